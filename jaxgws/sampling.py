@@ -115,7 +115,7 @@ def _perpendiculars(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cone_directions(axis: np.ndarray, half_angle: float, rng: np.random.Generator) -> np.ndarray:
-    """Unit directions ``(k, 3)``, uniform in solid angle, within ``half_angle`` of unit ``axis``."""
+    """Unit directions ``(k, 3)``, uniform in solid angle, within ``half_angle`` of ``axis``."""
     k = len(axis)
     cos_t = 1.0 - rng.random(k) * (1.0 - np.cos(half_angle))
     sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t**2))
@@ -256,7 +256,7 @@ def cast_rays(
 
 
 def _antipodal_pairs(mesh, count, normals, mu, rng, engine):
-    """First two contacts of ``count`` grasps: points, outward normals, faces ``(count, 2, ...)``."""
+    """First two contacts of each grasp: points, outward normals, faces, ``(count, 2, ...)``."""
     half_angle = float(np.arctan(mu))
     eps = 1e-6 * mesh.length
     p = np.zeros((count, 2, 3))
