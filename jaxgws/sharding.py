@@ -1,0 +1,128 @@
+"""Data parallelism over the local devices for flat batches of independent grasps.
+
+Grasps are independent, so a batch is split along its leading axis over a 1-D device mesh (axis
+``"batch"``) and each device scores its slice: no communication, and every grasp's result is the
+one a single device computes. The batch is padded to a multiple of the device count by repeating
+its last row (a valid grasp, so padding never produces NaN or warnings) and trimmed afterwards.
+
+    scorer = sharded(lambda c, n: ferrari_canny(c, n, com, mu=0.3))
+    q = scorer(contacts, normals)            # (B,) NumPy, from (B, n, 3) inputs
+    q = shard_batch(fn, contacts, normals)   # one-off form
+
+Multi-host: every process runs on its own local devices; split the batch between processes with
+:func:`process_slice` (see the README's "Several machines" section).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+AXIS = "batch"
+
+
+def batch_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A 1-D mesh with axis ``"batch"`` over ``devices`` (default: all local devices)."""
+    devs = list(jax.local_devices() if devices is None else devices)
+    if not devs:
+        raise ValueError("devices is empty")
+    return Mesh(np.array(devs), (AXIS,))
+
+
+def padded_size(size: int, n_devices: int) -> int:
+    """Smallest multiple of ``n_devices`` that is ``>= size`` (and ``>= n_devices``)."""
+    return max(1, -(-size // n_devices)) * n_devices
+
+
+def pad_rows(x: np.ndarray, size: int) -> np.ndarray:
+    """``x`` with its leading axis grown to ``size`` by repeating its last row."""
+    extra = size - x.shape[0]
+    if extra < 0:
+        raise ValueError(f"cannot pad {x.shape[0]} rows down to {size}")
+    if extra == 0:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], extra, axis=0)], axis=0)
+
+
+def process_slice(size: int) -> slice:
+    """This process's contiguous share of a flat batch of ``size`` (multi-host runs).
+
+    Process ``i`` of ``jax.process_count()`` gets rows ``[i*size//P, (i+1)*size//P)``.
+    """
+    p, i = jax.process_count(), jax.process_index()
+    return slice(i * size // p, (i + 1) * size // p)
+
+
+class ShardedBatchFn:
+    """``fn`` run data-parallel over a device mesh; built by :func:`sharded`.
+
+    ``fn(*arrays)`` must map arrays with a common leading batch axis ``B`` to a pytree of arrays
+    with leading axis ``B``, each output row depending only on the same input rows (a vmapped
+    per-grasp kernel). Calls take host arrays and return NumPy arrays. Compiled executables are
+    cached per padded input shape, so chunks of one size compile once.
+    """
+
+    def __init__(self, fn: Callable[..., Any], mesh: Mesh):
+        self.fn = fn
+        self.mesh = mesh
+        self.sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+        self._jit = jax.jit(fn)
+        self._compiled: dict[tuple, Any] = {}
+
+    @property
+    def n_devices(self) -> int:
+        return int(self.mesh.devices.size)
+
+    def _prepare(self, arrays: Sequence[Any], size: int | None) -> tuple[list[np.ndarray], int]:
+        if not arrays:
+            raise ValueError("give at least one batched array")
+        host = [np.asarray(a) for a in arrays]
+        lead = {a.shape[0] if a.ndim else None for a in host}
+        if len(lead) != 1 or None in lead:
+            raise ValueError(
+                f"arrays must share a leading batch axis, got shapes {[a.shape for a in host]}"
+            )
+        (n,) = lead
+        if n == 0:
+            raise ValueError("the batch is empty")
+        target = padded_size(n if size is None else max(n, size), self.n_devices)
+        return [pad_rows(a, target) for a in host], n
+
+    def compile(self, *arrays: Any, size: int | None = None) -> Any:
+        """Compile (ahead of time) for arrays like these padded to ``size`` rows; returns it."""
+        padded, _ = self._prepare(arrays, size)
+        key = tuple((a.shape, a.dtype.str) for a in padded)
+        if key not in self._compiled:
+            specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding) for a in padded]
+            self._compiled[key] = self._jit.lower(*specs).compile()
+        return self._compiled[key]
+
+    def __call__(self, *arrays: Any, size: int | None = None) -> Any:
+        """Outputs of ``fn`` for the ``B`` rows given, as NumPy arrays with leading axis ``B``.
+
+        ``size``: pad the batch to at least this many rows (rounded up to a multiple of the
+        device count) so that a short last chunk reuses the executable of the full ones.
+        """
+        padded, n = self._prepare(arrays, size)
+        exe = self.compile(*padded)
+        placed = [jax.device_put(a, self.sharding) for a in padded]
+        out = exe(*placed)
+        return jax.tree_util.tree_map(lambda y: np.asarray(y)[:n], out)
+
+
+def sharded(
+    fn: Callable[..., Any], *, devices: Sequence[jax.Device] | None = None
+) -> ShardedBatchFn:
+    """Wrap a batched ``fn`` to run data-parallel over ``devices`` (default: all local ones)."""
+    return ShardedBatchFn(fn, batch_mesh(devices))
+
+
+def shard_batch(
+    fn: Callable[..., Any], *arrays: Any, devices: Sequence[jax.Device] | None = None
+) -> Any:
+    """One-off ``sharded(fn, devices=devices)(*arrays)``; prefer :func:`sharded` in loops."""
+    return sharded(fn, devices=devices)(*arrays)
