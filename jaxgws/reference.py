@@ -1,0 +1,434 @@
+"""CPU references for the Ferrari–Canny Q (NumPy + SciPy only, one grasp at a time).
+
+* :func:`certified_q` / :func:`certified_solve`: the exact Q of the nonlinear-cone wrench space,
+  bracketed by an inner polytope refined from support points (Zheng 2013). Every vertex of the
+  polytope is a support point of the wrench set ``W``, so the polytope lies inside ``W`` and the
+  distance from the origin to its nearest facet is a lower bound on Q; the exact support function
+  ``h(u)`` at that facet's normal is an upper bound. Adding the support point of ``u`` cuts the facet
+  off, and the bracket closes.
+* :func:`qhull_q`: the seed paper's Qhull-m baseline (Section 4.1): every friction cone replaced by
+  an inscribed m-sided pyramid, a convex hull of primitive wrenches, the nearest facet. It
+  underestimates Q.
+
+The support function here is written with NumPy, independently of :mod:`jaxgws.support`, so that it
+can serve as a check on it. Conventions (DESIGN.md): inward unit normals ``n_i``, scaled lever arms
+``r_i = lam (p_i - com)``, wrench ``(f, r_i x f + lam tau n_i)`` (``tau``: torsional moment of a soft
+finger), unit normal force per contact (L-inf: Minkowski sum) or in total (L1: hull of the union).
+For a direction ``u = (u_f, u_t)`` contact ``i`` sees ``v_i = u_f + u_t x r_i`` and
+
+    a_i(u) = n_i . v_i + || (mu v_t,i, gamma lam (u_t . n_i)) ||,
+
+``h_inf(u) = sum_i max(0, a_i)``, ``h_1(u) = max_i max(0, a_i)``, ``Q = min_{|u|=1} h(u)``.
+
+These run Python loops over grasps and a 6-D Qhull per refinement step: they are test oracles,
+never the product path.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, NamedTuple
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+
+from jaxgws.grasp import NORMS, check_option, make_grasp
+
+ArrayLike = Any
+
+__all__ = [
+    "CertifiedQ",
+    "CertifiedSolution",
+    "QhullDegenerateWarning",
+    "certified_q",
+    "certified_solve",
+    "qhull_q",
+]
+
+
+class QhullDegenerateWarning(RuntimeWarning):
+    """Qhull could not build a full-dimensional hull (flat or degenerate input); Q set to 0."""
+
+
+class CertifiedQ(NamedTuple):
+    """Certified bracket ``lower <= Q <= upper``.
+
+    Attributes:
+      lower: ``B`` lower bounds (distance from the origin to the inner polytope's boundary).
+      upper: ``B`` upper bounds (exact support function ``h(u)`` at a unit direction ``u``).
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+
+
+class CertifiedSolution(NamedTuple):
+    """Result of :func:`certified_solve` for one grasp.
+
+    Attributes:
+      lower: scalar lower bound on Q.
+      upper: scalar upper bound on Q, ``h(direction)`` evaluated exactly.
+      direction: ``(6,)`` unit direction attaining ``upper`` (an approximate minimiser of ``h``);
+        zeros when the grasp was rejected as flat (no full-dimensional wrench space).
+      iterations: number of refinement steps taken.
+      converged: whether ``upper - lower <= tol * upper`` was reached (or Q = 0 was proved).
+    """
+
+    lower: float
+    upper: float
+    direction: np.ndarray
+    iterations: int
+    converged: bool
+
+
+# ----------------------------------------------------------------------------------------------
+# Support function and support points of the exact (nonlinear cone) wrench set, NumPy.
+
+
+class _Contacts(NamedTuple):
+    """One grasp, preprocessed: ``gen`` ``(n, 6, 3)`` maps a contact force to its wrench."""
+
+    normals: np.ndarray  # (n, 3)
+    gen: np.ndarray  # (n, 6, 3): [I; skew(r_i)]
+    twist: np.ndarray  # (n, 6): (0, lam n_i), wrench of a unit torsional moment
+    mu: float
+    torsion: float  # gamma
+    norm: str
+
+
+def _skew(r: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3)`` matrices with ``skew(r) @ f = r x f``."""
+    z = np.zeros_like(r[..., 0])
+    x, y, w = r[..., 0], r[..., 1], r[..., 2]
+    return np.stack(
+        [np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2
+    )
+
+
+def _prepare(contacts, normals, com, mu, lam, gamma, norm) -> _Contacts:
+    arms = lam * (contacts - com)
+    n = contacts.shape[0]
+    gen = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), _skew(arms)], axis=1)
+    twist = np.concatenate([np.zeros((n, 3)), lam * normals], axis=1)
+    return _Contacts(normals, gen, twist, float(mu), float(gamma), norm)
+
+
+def _contact_support(u: np.ndarray, c: _Contacts) -> tuple[np.ndarray, np.ndarray]:
+    """Values ``a_i(u)`` ``(k, n)`` and maximising wrenches ``(k, n, 6)`` for directions ``(k, 6)``.
+
+    The maximiser is the base-circle (ellipse, for soft fingers) point of the truncated cone that
+    points along the tangential part; where that part is zero, the disk centre ``n_i``.
+    """
+    v = np.einsum("nji,kj->kni", c.gen, u)  # force direction seen by each contact
+    vn = np.einsum("kni,ni->kn", v, c.normals)
+    vt = v - vn[..., None] * c.normals
+    spin = u @ c.twist.T  # lam (u_t . n_i)
+    tang = np.concatenate([c.mu * vt, (c.torsion * spin)[..., None]], axis=-1)
+    size = np.sqrt(np.sum(tang * tang, axis=-1))
+    safe = np.where(size > 0, size, 1.0)
+    d = np.where(size[..., None] > 0, tang / safe[..., None], 0.0)
+    force = c.normals + c.mu * d[..., :3]
+    w = np.einsum("nji,kni->knj", c.gen, force) + (c.torsion * d[..., 3])[..., None] * c.twist
+    return vn + size, w
+
+
+def _support(u: np.ndarray, c: _Contacts) -> tuple[np.ndarray, np.ndarray]:
+    """Support values ``h(u)`` ``(k,)`` and support points ``(k, 6)`` for directions ``(k, 6)``."""
+    a, w = _contact_support(u, c)
+    if c.norm == "linf":
+        on = a > 0
+        return np.sum(np.where(on, a, 0.0), axis=1), np.einsum("kn,knj->kj", on.astype(float), w)
+    best = np.argmax(a, axis=1)
+    k = np.arange(a.shape[0])
+    top = a[k, best]
+    point = np.where((top > 0)[:, None], w[k, best], 0.0)
+    return np.maximum(top, 0.0), point
+
+
+def _initial_directions(rng: np.random.Generator, k: int, torque_weight: float) -> np.ndarray:
+    """Axis directions plus random ones, half of them with the torque part weighted up."""
+    eye = np.eye(6)
+    g = rng.standard_normal((k, 6))
+    g[k // 2 :, 3:] *= torque_weight
+    u = np.concatenate([eye, -eye, g])
+    return u / np.linalg.norm(u, axis=1, keepdims=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# Certified Q.
+
+
+def _flat_direction(points: np.ndarray, scale: np.ndarray) -> np.ndarray | None:
+    """Unit normal (in wrench coordinates) of a hyperplane holding all points, or None if 6-D."""
+    y = points * scale
+    s, vt = np.linalg.svd(y - y.mean(axis=0), full_matrices=False)[1:]
+    if s[-1] > 1e-9 * s[0]:
+        return None
+    u = vt[-1] * scale  # normal in y maps back to the normal D a in w
+    return u / np.linalg.norm(u)
+
+
+def certified_solve(
+    contacts: ArrayLike,
+    normals: ArrayLike,
+    com: ArrayLike,
+    *,
+    mu: float,
+    norm: str = "linf",
+    torque_scale: float = 1.0,
+    torsion: float = 0.0,
+    tol: float = 1e-8,
+    max_iter: int = 400,
+    seed: int = 0,
+) -> CertifiedSolution:
+    """Certified bracket on Q and a near-minimising direction for ONE grasp.
+
+    Args:
+      contacts, normals: ``(n, 3)``; normals point into the object (normalised here).
+      com: ``(3,)`` centre of mass.
+      mu, torque_scale, torsion: scalars (friction, lam in 1/m, soft-finger gamma in m).
+      norm: ``"linf"`` or ``"l1"``.
+      tol: stop when ``upper - lower <= tol * upper``.
+      max_iter: refinement steps (each a batch of support points and a Qhull update).
+      seed: seed of the random initial directions.
+
+    Returns:
+      :class:`CertifiedSolution`. Grasps that are not force closure give ``lower = upper = 0``.
+    """
+    norm = check_option("norm", norm, NORMS)
+    g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
+    if g.batch_shape != ():
+        raise ValueError(f"certified_solve takes one grasp (n, 3), got batch {g.batch_shape}")
+    arr = [np.asarray(x, dtype=np.float64) for x in g]
+    c = _prepare(*arr, norm)
+    return _solve(c, float(arr[4]), tol, max_iter, seed)
+
+
+def _torque_weight(c: _Contacts, lam: float) -> float:
+    """Ratio of force to torque extent: rescales torque coordinates to make the hull well shaped."""
+    arm = np.max(np.linalg.norm(c.gen[:, 3:, :].reshape(-1, 9), axis=1)) / np.sqrt(2.0)
+    size = max(arm, c.torsion * lam)
+    return 1.0 / size if size > 1e-12 else 1.0
+
+
+_CFG = {"k0": 24, "per": 8, "opts": "Qx", "eps": 1e-9, "dup": 1e-9}
+STATS = {"rebuild": 0, "fail": 0}
+
+
+class _InnerHull:
+    """Incremental Qhull of support points, rebuilt from scratch when Qhull gives up.
+
+    Points are stored as given (wrench coordinates); Qhull sees them scaled (torque axes weighted
+    to the force scale) and shrunk toward the origin by random factors in ``[1 - eps, 1]``.
+    Shrinking keeps every point inside ``W`` (``0`` is in ``W``, ``W`` is convex), so the hull stays
+    an inner polytope, and it breaks the exact coplanarity of support points on ``W``'s flat faces
+    (disks, generator segments), which makes 6-D Qhull fail. The lower bound loses at most a
+    relative ``eps``.
+    """
+
+    def __init__(self, points: np.ndarray, scale: np.ndarray, eps: float, rng) -> None:
+        self.scale, self.eps, self.rng = scale, eps, rng
+        self.points = points
+        self.hull: ConvexHull | None = None
+        self._rebuild()
+
+    def _shrunk(self, p: np.ndarray, eps: float) -> np.ndarray:
+        return p * (1.0 - eps * self.rng.random((p.shape[0], 1))) * self.scale
+
+    def _rebuild(self) -> None:
+        for attempt in range(4):
+            try:
+                eps = self.eps * 10.0**attempt
+                self.hull = ConvexHull(
+                    self._shrunk(self.points, eps), incremental=True, qhull_options=_CFG["opts"]
+                )
+                return
+            except QhullError:
+                STATS["rebuild"] += 1
+        STATS["fail"] += 1
+        self.hull = None
+
+    def add(self, p: np.ndarray) -> None:
+        self.points = np.concatenate([self.points, p])
+        try:
+            self.hull.add_points(self._shrunk(p, self.eps))
+        except QhullError:
+            STATS["rebuild"] += 1
+            self._rebuild()
+
+    def facets(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unit outward normals ``(f, 6)`` and origin distances ``(f,)`` in wrench coordinates."""
+        eq = self.hull.equations
+        nw = eq[:, :6] * self.scale  # a . (D w) + b = (D a) . w + b
+        length = np.linalg.norm(nw, axis=1)
+        return nw / length[:, None], -eq[:, 6] / length
+
+
+def _solve(c: _Contacts, lam: float, tol: float, max_iter: int, seed: int) -> CertifiedSolution:
+    rng = np.random.default_rng(seed)
+    weight = _torque_weight(c, lam)
+    scale = np.array([1.0, 1.0, 1.0, weight, weight, weight])
+    dirs = _initial_directions(rng, _CFG["k0"], 1.0 / weight)
+    hval, pts = _support(dirs, c)
+    best = int(np.argmin(hval))
+    upper, u_best = float(hval[best]), dirs[best]
+    zero = CertifiedSolution(0.0, 0.0, u_best, 0, True)
+    if upper <= 0.0:
+        return zero
+    flat = _flat_direction(pts, scale)
+    if flat is not None:
+        # W lies in a hyperplane through the origin: no interior, Q = 0.
+        return zero._replace(direction=flat)
+    inner = _InnerHull(pts, scale, _CFG["eps"], rng)
+    lower = 0.0
+    for it in range(1, max_iter + 1):
+        if inner.hull is None:
+            return CertifiedSolution(lower, upper, u_best, it, False)
+        normal, dist = inner.facets()
+        order = np.argsort(dist)[: _CFG["per"]]
+        u, dist = normal[order], dist[order]
+        hval, new = _support(u, c)
+        if dist[0] <= 0:
+            if hval[0] <= 0.0:
+                return zero._replace(direction=u[0], iterations=it)
+        else:
+            lower = max(lower, float(dist[0]))
+        j = int(np.argmin(hval))
+        if hval[j] < upper:
+            upper, u_best = float(hval[j]), u[j]
+        if upper <= 0.0:
+            return zero._replace(direction=u_best, iterations=it)
+        if lower > 0 and upper - lower <= tol * upper:
+            return CertifiedSolution(lower, upper, u_best, it, True)
+        keep = hval - dist > 1e-14
+        y = new * scale
+        # Near-duplicate points make Qhull fail (dupridges) and add nothing: drop them.
+        old = inner.points * scale
+        dmin = np.min(np.linalg.norm(y[:, None, :] - old[None, :, :], axis=-1), axis=1)
+        keep &= dmin > _CFG["dup"]
+        pair = np.linalg.norm(y[:, None, :] - y[None, :, :], axis=-1)
+        keep &= ~np.any(np.triu(pair <= _CFG["dup"], 1), axis=0)
+        if not np.any(keep):
+            return CertifiedSolution(lower, upper, u_best, it, False)
+        inner.add(new[keep])
+    return CertifiedSolution(lower, upper, u_best, max_iter, False)
+
+
+def certified_q(
+    contacts: ArrayLike,
+    normals: ArrayLike,
+    com: ArrayLike,
+    *,
+    mu: ArrayLike,
+    norm: str = "linf",
+    torque_scale: ArrayLike = 1.0,
+    torsion: ArrayLike = 0.0,
+    tol: float = 1e-8,
+    max_iter: int = 400,
+) -> CertifiedQ:
+    """Certified bracket ``lower <= Q <= upper`` for a grasp ``(n, 3)`` or a batch ``(..., n, 3)``.
+
+    Args:
+      contacts, normals: ``(..., n, 3)``; normals point into the object.
+      com: ``(3,)`` or ``(..., 3)``.
+      mu, torque_scale, torsion: scalars or batch-shaped.
+      norm: ``"linf"`` (Minkowski sum) or ``"l1"`` (hull of the union).
+      tol: relative gap ``(upper - lower) / upper`` to reach.
+      max_iter: refinement steps per grasp; a grasp that runs out keeps its wider bracket.
+
+    Returns:
+      :class:`CertifiedQ` of arrays with the batch shape; ``(0, 0)`` for non-force-closure grasps.
+    """
+    norm = check_option("norm", norm, NORMS)
+    g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
+    batch = g.batch_shape
+    flat = [np.asarray(x, dtype=np.float64) for x in g.flatten()]
+    lo = np.empty(flat[0].shape[0])
+    hi = np.empty_like(lo)
+    for b in range(lo.size):
+        args = [x[b] for x in flat]
+        sol = _solve(_prepare(*args, norm), float(args[4]), tol, max_iter, 0)
+        lo[b], hi[b] = sol.lower, sol.upper
+    return CertifiedQ(lo.reshape(batch), hi.reshape(batch))
+
+
+# ----------------------------------------------------------------------------------------------
+# Qhull-m baseline.
+
+
+def qhull_q(
+    contacts: ArrayLike,
+    normals: ArrayLike,
+    com: ArrayLike,
+    *,
+    mu: ArrayLike,
+    m: int = 8,
+    norm: str = "linf",
+    torque_scale: ArrayLike = 1.0,
+) -> np.ndarray:
+    """The seed paper's Qhull-m Q for a grasp ``(n, 3)`` or a batch ``(..., n, 3)``.
+
+    Each cone is replaced by the inscribed m-sided pyramid with unit normal force: primitive forces
+    ``n_i + mu (cos(2 pi k / m) t1 + sin(2 pi k / m) t2)``. L-inf: hull of the Minkowski sum of the
+    sets ``{0} U {w_ik}`` (``(m + 1)^n`` points); L1: hull of the union of all ``w_ik`` and 0.
+
+    Returns:
+      ``B`` array: the smallest facet offset when the origin is strictly inside, else 0. A grasp whose
+      hull Qhull cannot build (flat or degenerate input) gets 0 and a :class:`QhullDegenerateWarning`.
+    """
+    norm = check_option("norm", norm, NORMS)
+    if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 3:
+        raise ValueError(f"m must be an integer >= 3, got {m!r}")
+    g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale)
+    batch = g.batch_shape
+    flat = [np.asarray(x, dtype=np.float64) for x in g.flatten()]
+    out = np.empty(flat[0].shape[0])
+    for b in range(out.size):
+        out[b] = _qhull_one(flat[0][b], flat[1][b], flat[2][b], flat[3][b], flat[4][b], int(m), norm)
+    return out.reshape(batch)
+
+
+def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit tangents ``(k, 3)`` ``t1, t2`` orthogonal to unit normals ``(k, 3)``."""
+    pick = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(n, pick)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return t1, np.cross(n, t1)
+
+
+def _primitive_wrenches(contacts, normals, com, mu, lam, m) -> np.ndarray:
+    """``(n, m, 6)`` wrenches of the pyramid edges, unit normal force."""
+    t1, t2 = _frame(normals)
+    ang = 2.0 * np.pi * np.arange(m) / m
+    f = (
+        normals[:, None, :]
+        + mu * np.cos(ang)[None, :, None] * t1[:, None, :]
+        + mu * np.sin(ang)[None, :, None] * t2[:, None, :]
+    )
+    arms = lam * (contacts - com)
+    return np.concatenate([f, np.cross(arms[:, None, :], f)], axis=-1)
+
+
+def _qhull_one(contacts, normals, com, mu, lam, m, norm) -> float:
+    prim = _primitive_wrenches(contacts, normals, com, mu, lam, m)
+    n = prim.shape[0]
+    sets = np.concatenate([np.zeros((n, 1, 6)), prim], axis=1)  # (n, m + 1, 6)
+    if norm == "l1":
+        pts = sets.reshape(-1, 6)[m:]  # one origin is enough
+    else:
+        pts = sets[0]
+        for i in range(1, n):  # Minkowski sum, all (m + 1)^n combinations
+            pts = (pts[:, None, :] + sets[i][None, :, :]).reshape(-1, 6)
+    try:
+        hull = ConvexHull(pts)
+    except QhullError as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else "QhullError"
+        warnings.warn(
+            f"Qhull could not build the wrench hull ({first}); Q = 0",
+            QhullDegenerateWarning,
+            stacklevel=3,
+        )
+        return 0.0
+    offsets = -hull.equations[:, 6]
+    q = float(np.min(offsets))
+    return q if q > 0 else 0.0
