@@ -1,0 +1,834 @@
+"""The ``jaxgws`` command line: ``demo``, ``score``, ``sample`` (and plug-in commands).
+
+Each subcommand is one ``configure(parser)`` function plus one ``run(args) -> int`` function,
+registered with :func:`command`. Modules named in ``EXTENSIONS`` are imported when they exist and
+register their own commands the same way, e.g. ``jaxgws/cli_synth.py``::
+
+    from jaxgws.cli import command
+
+    def _configure(p): p.add_argument("--mesh", required=True)
+
+    @command("synth", "optimise grasps on a mesh", _configure)
+    def synth(args) -> int: ...
+
+Keep module-level imports of such modules light (import JAX inside ``run``): the parser, and so
+``jaxgws --help``, is built from all of them.
+
+User errors (bad files, bad options) print ``jaxgws: error: ...`` and exit with status 2, without a
+traceback.
+
+Grasp files read by ``score`` (``k`` grasps of ``n`` contacts, normals pointing INTO the object):
+
+- ``.npz``: ``contacts`` and ``normals`` ``(k, n, 3)``; optional ``com`` ``(3,)`` or ``(k, 3)`` and
+  ``mu`` scalar or ``(k,)`` (the files ``jaxgws sample`` writes).
+- ``.npy``: a float array ``(k, n, 6)``, each contact's point then normal, or a structured array of
+  ``k`` records with fields ``contacts`` and ``normals`` of shape ``(n, 3)``.
+- ``.csv``: a header row, then one grasp per row. Columns ``p{i}x,p{i}y,p{i}z,n{i}x,n{i}y,n{i}z``
+  for contact ``i = 0 .. n-1`` (any order) and optionally ``mu``. Blank lines and lines starting
+  with ``#`` are skipped.
+
+Command-line values win over values stored in the file (``--com`` / ``--mesh`` over ``com``,
+``--mu`` over ``mu``); ``mu`` defaults to 0.3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import importlib.util
+import json
+import os
+import re
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+EXTENSIONS = ("jaxgws.cli_synth",)
+GRASP_SUFFIXES = (".npz", ".npy", ".csv")
+RESULT_SUFFIXES = (".npz", ".csv", ".parquet")
+DEFAULT_MU = 0.3
+FORMATS = """grasp files (k grasps of n contacts, normals pointing INTO the object):
+  .npz  arrays contacts, normals (k, n, 3); optional com (3,) or (k, 3), mu () or (k,)
+  .npy  float array (k, n, 6): point then normal of each contact; or a structured
+        array of k records with fields contacts, normals of shape (n, 3)
+  .csv  header p0x,p0y,p0z,n0x,n0y,n0z,p1x,... (any order, optional mu), one grasp per row
+command-line --com/--mesh and --mu win over the file's com and mu (default mu 0.3)"""
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+@dataclass(frozen=True)
+class Command:
+    name: str
+    help: str
+    configure: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+COMMANDS: dict[str, Command] = {}
+
+
+def command(name: str, help: str, configure: Callable[[argparse.ArgumentParser], None]):
+    """Decorator registering ``run(args) -> int`` as subcommand ``name``."""
+
+    def register(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+        COMMANDS[name] = Command(name, help, configure, run)
+        return run
+
+    return register
+
+
+def _load_extensions() -> None:
+    for module in EXTENSIONS:
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except ModuleNotFoundError:
+            found = False
+        if not found:
+            continue
+        try:
+            importlib.import_module(module)
+        except Exception as err:  # a broken plug-in must not take the other commands down
+            print(f"jaxgws: warning: could not load {module}: {err}", file=sys.stderr)
+
+
+def _say(args: argparse.Namespace, *lines: str) -> None:
+    if not getattr(args, "quiet", False):
+        for line in lines:
+            print(line, file=sys.stderr)
+
+
+def _setup_jax(args: argparse.Namespace) -> None:
+    import jax
+
+    # Q's accuracy targets are stated for float64; --float32 trades them for speed on accelerators.
+    jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
+
+
+# --------------------------------------------------------------------------- grasp files
+
+
+@dataclass(frozen=True)
+class GraspFile:
+    """Grasps read from a file: ``contacts``/``normals`` ``(k, n, 3)``, optional ``com``, ``mu``.
+
+    ``lines``: ``(k,)`` line number of each grasp in a CSV file (None for binary files).
+    """
+
+    path: str
+    contacts: np.ndarray
+    normals: np.ndarray
+    com: np.ndarray | None
+    mu: np.ndarray | None
+    lines: np.ndarray | None
+
+    def where(self, i: int) -> str:
+        if self.lines is not None:
+            return f"{self.path}: line {int(self.lines[i])} (grasp {i})"
+        return f"{self.path}: grasp {i}"
+
+
+def _suffix(path: str, allowed: tuple[str, ...], what: str) -> str:
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in allowed:
+        raise CliError(
+            f"{path}: {what} must end in one of {', '.join(allowed)}, not {ext or '(none)'}"
+        )
+    return ext
+
+
+def _float_array(path: str, name: str, x: Any) -> np.ndarray:
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise CliError(f"{path}: array {name!r} is not numeric ({err})") from err
+
+
+def _read_npz(path: str) -> GraspFile:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except Exception as err:
+        raise CliError(f"{path}: cannot read as .npz ({err})") from err
+    missing = [k for k in ("contacts", "normals") if k not in arrays]
+    if missing:
+        raise CliError(
+            f"{path}: missing array(s) {', '.join(missing)} (has: {', '.join(arrays) or 'none'})"
+        )
+    get = {k: _float_array(path, k, v) for k, v in arrays.items() if k in ("contacts", "normals")}
+    com = _float_array(path, "com", arrays["com"]) if "com" in arrays else None
+    mu = _float_array(path, "mu", arrays["mu"]) if "mu" in arrays else None
+    return GraspFile(path, get["contacts"], get["normals"], com, mu, None)
+
+
+def _read_npy(path: str) -> GraspFile:
+    try:
+        data = np.load(path, allow_pickle=False, mmap_mode="r")
+    except Exception as err:
+        raise CliError(f"{path}: cannot read as .npy ({err})") from err
+    if data.dtype.names:
+        missing = [k for k in ("contacts", "normals") if k not in data.dtype.names]
+        if missing:
+            raise CliError(f"{path}: structured array lacks field(s) {', '.join(missing)}")
+        contacts = _float_array(path, "contacts", data["contacts"])
+        normals = _float_array(path, "normals", data["normals"])
+    else:
+        if data.ndim != 3 or data.shape[-1] != 6:
+            raise CliError(
+                f"{path}: expected an array of shape (k, n, 6) (point then normal per contact), "
+                f"got {data.shape}"
+            )
+        arr = _float_array(path, "array", data)
+        contacts, normals = arr[..., :3], arr[..., 3:]
+    return GraspFile(path, contacts, normals, None, None, None)
+
+
+_CSV_COLUMN = re.compile(r"^([pn])(\d+)([xyz])$")
+
+
+def _csv_layout(path: str, header: list[str], line: int) -> tuple[int, np.ndarray, int | None]:
+    """Number of contacts, column index of each ``(contact, p|n, xyz)`` slot, mu column."""
+    slots: dict[tuple[int, int, int], int] = {}
+    mu_col = None
+    for j, name in enumerate(header):
+        m = _CSV_COLUMN.match(name)
+        if name == "mu":
+            mu_col = j
+        elif m:
+            key = (int(m[2]), "pn".index(m[1]), "xyz".index(m[3]))
+            if key in slots:
+                raise CliError(f"{path}: line {line}: column {name!r} appears twice")
+            slots[key] = j
+        else:
+            raise CliError(
+                f"{path}: line {line}: unknown column {name!r}; expected a header like "
+                "p0x,p0y,p0z,n0x,n0y,n0z,p1x,... (and optionally mu)"
+            )
+    if not slots:
+        raise CliError(f"{path}: line {line}: the header names no contact columns (p0x, ...)")
+    n = 1 + max(k[0] for k in slots)
+    index = np.zeros((n, 2, 3), dtype=np.int64)
+    for i in range(n):
+        for a, kind in enumerate("pn"):
+            for b, axis in enumerate("xyz"):
+                if (i, a, b) not in slots:
+                    raise CliError(f"{path}: line {line}: the header lacks column {kind}{i}{axis}")
+                index[i, a, b] = slots[(i, a, b)]
+    return n, index, mu_col
+
+
+def _read_csv(path: str) -> GraspFile:
+    header = None
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh)
+            for row in reader:
+                line = reader.line_num
+                if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+                    continue
+                if header is None:
+                    header = [c.strip() for c in row]
+                    n, index, mu_col = _csv_layout(path, header, line)
+                    continue
+                if len(row) != len(header):
+                    raise CliError(
+                        f"{path}: line {line}: expected {len(header)} fields, got {len(row)}"
+                    )
+                try:
+                    rows.append([float(c) for c in row])
+                except ValueError:
+                    j = next(j for j, c in enumerate(row) if not _is_float(c))
+                    raise CliError(
+                        f"{path}: line {line}, column {header[j]!r}: "
+                        f"cannot read {row[j].strip()!r} as a number"
+                    ) from None
+                lines.append(line)
+    except UnicodeDecodeError as err:
+        raise CliError(f"{path}: not a UTF-8 text CSV file ({err.reason})") from err
+    except csv.Error as err:
+        raise CliError(f"{path}: malformed CSV ({err})") from err
+    if header is None:
+        raise CliError(f"{path}: the file is empty (no header row)")
+    table = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(header))
+    grasp = table[:, index]  # (k, n, 2, 3)
+    mu = table[:, mu_col] if mu_col is not None else None
+    return GraspFile(
+        path, grasp[:, :, 0], grasp[:, :, 1], None, mu, np.asarray(lines, dtype=np.int64)
+    )
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _validate(g: GraspFile) -> GraspFile:
+    path = g.path
+    if g.contacts.ndim != 3 or g.contacts.shape[-1] != 3:
+        raise CliError(f"{path}: contacts must have shape (k, n, 3), got {g.contacts.shape}")
+    if g.normals.shape != g.contacts.shape:
+        raise CliError(
+            f"{path}: normals {g.normals.shape} and contacts {g.contacts.shape} differ in shape"
+        )
+    k, n, _ = g.contacts.shape
+    if k == 0:
+        raise CliError(f"{path}: the file holds no grasps")
+    if n < 2:
+        raise CliError(f"{path}: a grasp needs at least 2 contacts, got {n}")
+    for name, x in (("contacts", g.contacts), ("normals", g.normals)):
+        bad = ~np.all(np.isfinite(x), axis=(1, 2))
+        if bad.any():
+            raise CliError(f"{g.where(int(np.argmax(bad)))}: {name} contain NaN or inf")
+    length = np.linalg.norm(g.normals, axis=-1)
+    zero = length <= 1e-12
+    if zero.any():
+        i, j = np.argwhere(zero)[0]
+        raise CliError(f"{g.where(int(i))}: the normal of contact {int(j)} has zero length")
+    if g.com is not None and (g.com.shape not in ((3,), (k, 3)) or not np.all(np.isfinite(g.com))):
+        raise CliError(f"{path}: com must be finite with shape (3,) or ({k}, 3), got {g.com.shape}")
+    if g.mu is not None:
+        if g.mu.shape not in ((), (k,)):
+            raise CliError(f"{path}: mu must be a scalar or have shape ({k},), got {g.mu.shape}")
+        bad = ~(np.isfinite(g.mu) & (g.mu > 0))
+        if np.any(bad):
+            i = int(np.argmax(np.atleast_1d(bad)))
+            raise CliError(f"{g.where(i) if g.mu.ndim else path}: mu must be finite and > 0")
+    return g
+
+
+def read_grasps(path: str) -> GraspFile:
+    """Read and validate a grasp file (.npz, .npy, .csv); raises :class:`CliError`."""
+    ext = _suffix(path, GRASP_SUFFIXES, "a grasp file")
+    if not os.path.isfile(path):
+        raise CliError(f"{path}: no such file")
+    reader = {".npz": _read_npz, ".npy": _read_npy, ".csv": _read_csv}[ext]
+    return _validate(reader(path))
+
+
+def write_grasps(path: str, contacts, normals, com, mu: float, **extra: Any) -> None:
+    """Write grasps as .npz (``contacts``, ``normals``, ``com``, ``mu``, extras) or .csv."""
+    ext = _suffix(path, (".npz", ".csv"), "a grasp output")
+    if ext == ".npz":
+        _atomic(
+            path,
+            lambda fh: np.savez(fh, contacts=contacts, normals=normals, com=com, mu=mu, **extra),
+        )
+        return
+    k, n, _ = contacts.shape
+    header = [f"{c}{i}{a}" for i in range(n) for c in "pn" for a in "xyz"]
+    table = np.concatenate([contacts, normals], axis=-1).reshape(k, 6 * n)
+
+    def write(fh):
+        text = [",".join(header)]
+        text += [",".join(repr(float(v)) for v in row) for row in table]
+        fh.write(("\n".join(text) + "\n").encode())
+
+    _atomic(path, write)
+
+
+def _atomic(path: str, write: Callable[[Any], None]) -> None:
+    """Write through a temporary file and rename, so a crash never leaves a half file."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+# --------------------------------------------------------------------------- results
+
+
+def _have_pyarrow() -> bool:
+    return importlib.util.find_spec("pyarrow") is not None
+
+
+def write_results(path: str, q: np.ndarray, fc: np.ndarray, meta: dict[str, Any]) -> None:
+    """Write ``q`` and ``force_closure`` (``(k,)`` each) as .npz, .csv or .parquet."""
+    ext = _suffix(path, RESULT_SUFFIXES, "the output")
+    if ext == ".npz":
+        _atomic(path, lambda fh: np.savez(fh, q=q, force_closure=fc, **meta))
+    elif ext == ".csv":
+
+        def write(fh):
+            lines = ["index,q,force_closure"]
+            lines += [
+                f"{i},{float(v)!r},{int(b)}" for i, (v, b) in enumerate(zip(q, fc, strict=True))
+            ]
+            fh.write(("\n".join(lines) + "\n").encode())
+
+        _atomic(path, write)
+    else:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.table({"index": np.arange(len(q)), "q": q, "force_closure": fc})
+        table = table.replace_schema_metadata({k: json.dumps(v) for k, v in meta.items()})
+        _atomic(path, lambda fh: pq.write_table(table, fh))
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+def make_scorer(method: str, norm: str, torque_scale: float) -> Callable[..., tuple]:
+    """``score(contacts, normals, com, mu) -> (q, force_closure)`` on flat batches (host arrays).
+
+    ``"exact"`` runs ``jaxgws.quality.quality`` data-parallel over the local devices (compiled
+    once per chunk size); ``"cbf"`` and ``"qhull"`` call the reproduction paths as they are
+    (their force-closure flag is ``q > 0``).
+    """
+    if method == "exact":
+        from jaxgws import quality as quality_mod
+        from jaxgws.sharding import sharded
+
+        def kernel(c, n, com, mu):
+            r = quality_mod.quality(c, n, com, mu=mu, norm=norm, torque_scale=torque_scale)
+            return r.q, r.force_closure
+
+        return sharded(kernel)
+    if method == "cbf":
+        from jaxgws import cbf
+
+        def score_cbf(c, n, com, mu, size=None):
+            q = np.asarray(cbf.q_distance(c, n, com, mu=mu, torque_scale=torque_scale).q)
+            return q, q > 0
+
+        return score_cbf
+    from jaxgws import reference
+
+    def score_qhull(c, n, com, mu, size=None):
+        q = np.asarray(
+            reference.qhull_q(c, n, com, mu=mu, m=8, norm=norm, torque_scale=torque_scale)
+        )
+        return q, q > 0
+
+    return score_qhull
+
+
+def _import_scorer(method: str, norm: str, torque_scale: float):
+    module = {"exact": "jaxgws.quality", "cbf": "jaxgws.cbf", "qhull": "jaxgws.reference"}[method]
+    try:
+        return make_scorer(method, norm, torque_scale)
+    except ImportError as err:
+        raise CliError(
+            f"--method {method} needs {module}, which cannot be imported: {err}"
+        ) from err
+
+
+def _chunk_name(i: int) -> str:
+    return f"chunk_{i:06d}.npz"
+
+
+def _read_chunk(path: str, size: int) -> tuple[np.ndarray, np.ndarray] | None:
+    try:
+        with np.load(path) as d:
+            q, fc = d["q"], d["force_closure"]
+    except Exception:
+        return None  # unreadable: recompute it
+    return (q, fc) if q.shape == (size,) and fc.shape == (size,) else None
+
+
+def _prepare_partial(folder: str, manifest: dict[str, Any], resume: bool) -> None:
+    """Create the partial-output folder, or check that the one being resumed matches."""
+    path = os.path.join(folder, "manifest.json")
+    if os.path.isdir(folder):
+        if not resume:
+            raise CliError(
+                f"{folder} holds the chunks of an earlier, unfinished run: pass --resume to "
+                "continue it, or delete the folder to start again"
+            )
+        try:
+            with open(path) as fh:
+                old = json.load(fh)
+        except (OSError, ValueError) as err:
+            raise CliError(
+                f"{path}: cannot read the manifest of the run to resume ({err})"
+            ) from err
+        diff = [k for k in manifest if old.get(k) != manifest[k]]
+        if diff:
+            what = ", ".join(f"{k}: {old.get(k)!r} then, {manifest[k]!r} now" for k in diff)
+            raise CliError(
+                f"{folder} was made with other inputs or options ({what}); delete it or rerun "
+                "with the same ones"
+            )
+        return
+    os.makedirs(folder)
+    _atomic(path, lambda fh: fh.write(json.dumps(manifest, indent=1).encode()))
+
+
+def _progress(args: argparse.Namespace, total: int, initial: int, unit: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit=unit,
+        file=sys.stderr,
+        disable=args.quiet or not sys.stderr.isatty(),
+        dynamic_ncols=True,
+    )
+
+
+def _configure_score(p: argparse.ArgumentParser) -> None:
+    p.add_argument("grasps", help="grasp file: .npz, .npy or .csv (see `jaxgws --help`)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--mesh", help="bundled object id or mesh file; gives the centre of mass")
+    where.add_argument("--com", nargs=3, type=float, metavar=("X", "Y", "Z"), help="centre of mass")
+    p.add_argument(
+        "--mu",
+        type=float,
+        default=None,
+        help=f"friction coefficient (default: the file's, else {DEFAULT_MU})",
+    )
+    p.add_argument("--norm", choices=("linf", "l1"), default="linf")
+    p.add_argument("--method", choices=("exact", "cbf", "qhull"), default="exact")
+    p.add_argument(
+        "--torque-scale",
+        default="1",
+        help="torque scale lam (1/m) of the wrench (f, lam r x f), or 'mesh' for 1/length of "
+        "--mesh (default 1, as in the seed paper)",
+    )
+    p.add_argument("--chunk", type=int, default=4096, help="grasps per chunk (default 4096)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("-o", "--output", required=True, help="result file: .npz, .csv or .parquet")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
+    p.add_argument("--timings-json", help="write the load/compile/compute/write seconds here")
+    p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)
+
+
+@command("score", "score grasps from a file (Ferrari-Canny Q and force closure)", _configure_score)
+def run_score(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    out_ext = _suffix(args.output, RESULT_SUFFIXES, "the output")
+    if out_ext == ".parquet" and not _have_pyarrow():
+        raise CliError(f"{args.output}: writing .parquet needs pyarrow; write .npz or .csv instead")
+    if args.chunk < 1:
+        raise CliError(f"--chunk must be >= 1, got {args.chunk}")
+    if args.mu is not None and not (np.isfinite(args.mu) and args.mu > 0):
+        raise CliError(f"--mu must be > 0, got {args.mu}")
+    g = read_grasps(args.grasps)
+    k = g.contacts.shape[0]
+
+    mesh = None
+    if args.mesh is not None:
+        from jaxgws.mesh import load_mesh
+
+        try:
+            mesh = load_mesh(args.mesh)
+        except ValueError as err:
+            raise CliError(str(err)) from err
+    if args.com is not None:
+        com = np.asarray(args.com, dtype=np.float64)
+    elif mesh is not None:
+        com = np.asarray(mesh.com)
+    elif g.com is not None:
+        com = g.com
+    else:
+        raise CliError(f"{args.grasps}: no centre of mass in the file: give --mesh or --com")
+    if args.torque_scale == "mesh":
+        if mesh is None:
+            raise CliError("--torque-scale mesh needs --mesh")
+        torque_scale = 1.0 / mesh.length
+    else:
+        try:
+            torque_scale = float(args.torque_scale)
+        except ValueError:
+            raise CliError(
+                f"--torque-scale must be a number or 'mesh', not {args.torque_scale!r}"
+            ) from None
+        if not (np.isfinite(torque_scale) and torque_scale >= 0):
+            raise CliError(f"--torque-scale must be >= 0, got {torque_scale}")
+    mu = np.asarray(args.mu if args.mu is not None else (g.mu if g.mu is not None else DEFAULT_MU))
+    com_b = np.broadcast_to(com, (k, 3))
+    mu_b = np.broadcast_to(mu, (k,)).astype(np.float64)
+
+    _setup_jax(args)
+    scorer = _import_scorer(args.method, args.norm, torque_scale)
+    stat = os.stat(args.grasps)
+    manifest = {
+        "input": os.path.abspath(args.grasps),
+        "input_bytes": stat.st_size,
+        "input_mtime_ns": stat.st_mtime_ns,
+        "grasps": k,
+        "chunk": args.chunk,
+        "method": args.method,
+        "norm": args.norm,
+        "torque_scale": torque_scale,
+        "com": np.asarray(com).ravel().tolist() if np.ndim(com) == 1 else "per grasp",
+        "mu": float(mu) if mu.ndim == 0 else "per grasp",
+        "float32": bool(args.float32),
+    }
+    folder = args.output + ".partial"
+    _prepare_partial(folder, manifest, args.resume)
+    starts = list(range(0, k, args.chunk))
+    done = {
+        i: r
+        for i, s in enumerate(starts)
+        if (r := _read_chunk(os.path.join(folder, _chunk_name(i)), min(args.chunk, k - s)))
+    }
+    t_load = time.perf_counter() - t0
+
+    t_compile = t_compute = t_write = 0.0
+    todo = [i for i in range(len(starts)) if i not in done]
+    size = min(args.chunk, k)  # every chunk is padded to this: one compilation
+    if todo and hasattr(scorer, "compile"):
+        t = time.perf_counter()
+        s = starts[todo[0]]
+        first = (g.contacts[s : s + 1], g.normals[s : s + 1], com_b[:1], mu_b[:1])
+        scorer.compile(*first, size=size)
+        t_compile = time.perf_counter() - t
+    ran = 0
+    bar = _progress(args, k, sum(len(r[0]) for r in done.values()), "grasp")
+    with bar:
+        for i in todo:
+            if args.stop_after_chunks is not None and ran >= args.stop_after_chunks:
+                bar.close()
+                _say(args, f"stopped after {ran} chunks; rerun with --resume to finish")
+                return 3
+            s = slice(starts[i], starts[i] + args.chunk)
+            t = time.perf_counter()
+            q, fc = scorer(g.contacts[s], g.normals[s], com_b[s], mu_b[s], size=size)
+            t_compute += time.perf_counter() - t
+            t = time.perf_counter()
+            q, fc = np.asarray(q, dtype=np.float64), np.asarray(fc, dtype=bool)
+            path = os.path.join(folder, _chunk_name(i))
+            _atomic(path, lambda fh, q=q, fc=fc: np.savez(fh, q=q, force_closure=fc))
+            t_write += time.perf_counter() - t
+            done[i] = (q, fc)
+            ran += 1
+            bar.update(len(q))
+
+    t = time.perf_counter()
+    q = np.concatenate([done[i][0] for i in range(len(starts))])
+    fc = np.concatenate([done[i][1] for i in range(len(starts))])
+    meta = {k: v for k, v in manifest.items() if k in ("method", "norm", "torque_scale")}
+    meta["mu"] = mu
+    write_results(args.output, q, fc, meta)
+    shutil.rmtree(folder)
+    t_write += time.perf_counter() - t
+
+    timings = {"load": t_load, "compile": t_compile, "compute": t_compute, "write": t_write}
+    timings.update(grasps=k, chunks=len(starts), computed_chunks=ran)
+    if args.timings_json:
+        with open(args.timings_json, "w") as fh:
+            json.dump(timings, fh, indent=1)
+    rate = f", {k / t_compute:,.0f} grasps/s" if t_compute > 0 and ran == len(starts) else ""
+    _say(
+        args,
+        f"scored {k} grasps ({int(fc.sum())} force closure) with --method {args.method}"
+        f"{rate}; wrote {args.output}",
+    )
+    return 0
+
+
+# --------------------------------------------------------------------------- sample
+
+
+def _configure_sample(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mesh", required=True, help="bundled object id or mesh file")
+    p.add_argument("--contacts", type=int, default=3, help="contacts per grasp (default 3)")
+    p.add_argument("--count", type=int, default=1000, help="number of grasps (default 1000)")
+    p.add_argument("--method", choices=("uniform", "antipodal"), default="uniform")
+    p.add_argument("--normals", choices=("face", "vertex"), default="face")
+    p.add_argument(
+        "--mu",
+        type=float,
+        default=DEFAULT_MU,
+        help="stored with the grasps; the antipodal sampler aims for it",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", "--output", required=True, help="grasp file: .npz (or .csv)")
+    p.add_argument("--quiet", action="store_true")
+
+
+@command(
+    "sample", "sample candidate grasps on a mesh, in the format `score` reads", _configure_sample
+)
+def run_sample(args: argparse.Namespace) -> int:
+    from jaxgws.mesh import load_mesh
+    from jaxgws.sampling import sample_grasps
+
+    _suffix(args.output, (".npz", ".csv"), "a grasp output")
+    if args.contacts < 2 or args.count < 1:
+        raise CliError("--contacts must be >= 2 and --count >= 1")
+    if not args.mu > 0:
+        raise CliError(f"--mu must be > 0, got {args.mu}")
+    try:
+        mesh = load_mesh(args.mesh)
+    except ValueError as err:
+        raise CliError(str(err)) from err
+    rng = np.random.default_rng(args.seed)
+    step = 10_000  # one Generator through all blocks: the grasps depend only on the seed
+    parts = []
+    with _progress(args, args.count, 0, "grasp") as bar:
+        for s in range(0, args.count, step):
+            m = min(step, args.count - s)
+            parts.append(
+                sample_grasps(
+                    mesh,
+                    args.contacts,
+                    m,
+                    method=args.method,
+                    normals=args.normals,
+                    seed=rng,
+                    mu=args.mu,
+                )
+            )
+            bar.update(m)
+    contacts = np.concatenate([p.contacts for p in parts])
+    normals = np.concatenate([p.normals for p in parts])
+    faces = np.concatenate([p.faces for p in parts])
+    if args.output.lower().endswith(".npz"):
+        write_grasps(args.output, contacts, normals, mesh.com, args.mu, faces=faces, mesh=mesh.name)
+    else:
+        write_grasps(args.output, contacts, normals, mesh.com, args.mu)
+    _say(args, f"sampled {args.count} grasps on {mesh.name} ({args.method}); wrote {args.output}")
+    return 0
+
+
+# --------------------------------------------------------------------------- demo
+
+
+def _configure_demo(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--object", default="011_banana", help="bundled object id or mesh file")
+    p.add_argument("--contacts", type=int, default=3)
+    p.add_argument("--count", type=int, default=2000)
+    p.add_argument("--mu", type=float, default=DEFAULT_MU)
+    p.add_argument(
+        "--method", choices=("uniform", "antipodal"), default="antipodal", help="sampler"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--top", type=int, default=5, help="rows of the table (default 5)")
+    p.add_argument("-o", "--output", default="demo.png", help="PNG of the best grasp")
+    p.add_argument("--float32", action="store_true", help=argparse.SUPPRESS)
+
+
+@command("demo", "sample, score and plot grasps on a bundled object", _configure_demo)
+def run_demo(args: argparse.Namespace) -> int:
+    from jaxgws.mesh import load_mesh
+    from jaxgws.sampling import sample_grasps
+
+    if args.contacts < 2 or args.count < 1:
+        raise CliError("--contacts must be >= 2 and --count >= 1")
+    _setup_jax(args)
+    try:
+        mesh = load_mesh(args.object)
+    except ValueError as err:
+        raise CliError(str(err)) from err
+    t = time.perf_counter()
+    g = sample_grasps(
+        mesh, args.contacts, args.count, method=args.method, seed=args.seed, mu=args.mu
+    )
+    t_sample = time.perf_counter() - t
+    scorer = _import_scorer("exact", "linf", 1.0)
+    com = np.broadcast_to(mesh.com, (args.count, 3))
+    mu = np.full(args.count, args.mu)
+    t = time.perf_counter()
+    scorer.compile(g.contacts, g.normals, com, mu)
+    t_compile = time.perf_counter() - t
+    t = time.perf_counter()
+    q, fc = scorer(g.contacts, g.normals, com, mu)
+    t_score = time.perf_counter() - t
+
+    order = np.argsort(-q, kind="stable")
+    print(
+        f"{mesh.name}: {args.count} {args.method} grasps of {args.contacts} contacts, "
+        f"mu = {args.mu}, L-inf, torque scale 1/m"
+    )
+    print(f"force closure: {int(fc.sum())} of {args.count} ({100 * fc.mean():.1f}%)")
+    print(f"{'rank':>4} {'grasp':>6} {'Q':>12}  force closure")
+    for r, i in enumerate(order[: args.top], start=1):
+        print(f"{r:>4} {i:>6} {q[i]:>12.4e}  {'yes' if fc[i] else 'no'}")
+    print(
+        f"sampling {t_sample:.2f} s; compile {t_compile:.2f} s; scoring {t_score:.2f} s = "
+        f"{args.count / t_score:,.0f} grasps/s after compilation"
+    )
+    best = int(order[0])
+    _plot_png(
+        mesh,
+        g.contacts[best],
+        g.normals[best],
+        args.mu,
+        f"{mesh.name}: Q = {q[best]:.3e}",
+        args.output,
+    )
+    print(f"wrote {args.output} (grasp {best})")
+    return 0
+
+
+def _plot_png(mesh, contacts, normals, mu, title, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxgws.plot import plot_grasp
+
+    fig = plot_grasp(mesh, contacts, normals, mu=mu, title=title)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    _load_extensions()
+    parser = argparse.ArgumentParser(
+        prog="jaxgws",
+        description="Exact, batched Ferrari-Canny grasp quality. Try `jaxgws demo`.",
+        epilog=FORMATS,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for cmd in COMMANDS.values():
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
+        cmd.configure(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``jaxgws`` and ``python -m jaxgws``; returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error argparse already printed
+        return int(exc.code or 0)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args))
+    except CliError as err:
+        print(f"jaxgws: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        where = getattr(args, "output", None)
+        hint = (
+            f"; finished chunks are kept in {where}.partial, rerun with --resume"
+            if args.command == "score"
+            else ""
+        )
+        print(f"jaxgws: interrupted{hint}", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
