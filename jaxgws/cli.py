@@ -43,6 +43,7 @@ import re
 import shutil
 import sys
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -153,6 +154,8 @@ def _float_array(path: str, name: str, x: Any) -> np.ndarray:
 
 
 def _read_npz(path: str) -> GraspFile:
+    if not zipfile.is_zipfile(path):
+        raise CliError(f"{path}: not an .npz file (an .npz is a zip archive of .npy arrays)")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
