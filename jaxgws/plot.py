@@ -465,6 +465,7 @@ def plot_wrench_space(
     resolution: int = 400,
     color: Any = "tab:blue",
     title: str | None = None,
+    extent: float | None = None,
 ) -> Figure:
     """The grasp wrench space projected onto the force or torque subspace, with the Q ball.
 
@@ -482,6 +483,8 @@ def plot_wrench_space(
       subspace: ``"force"`` (first three coordinates) or ``"torque"`` (last three).
       q: radius of the inscribed ball to draw, if given.
       resolution: number of support directions (Fibonacci sphere), ``>= 4``.
+      extent: half-width of the drawn cube around the origin; by default it fits the hull. Give
+        several panels the same ``extent`` to compare their sizes.
 
     Returns:
       The figure, with a ``"jaxgws:hull"`` surface, a ``"jaxgws:origin"`` marker and a
@@ -496,6 +499,8 @@ def plot_wrench_space(
         raise ValueError(f"resolution must be >= 4, got {resolution}")
     if q is not None and (not np.isfinite(float(q)) or float(q) < 0):
         raise ValueError(f"q must be a finite number >= 0, got {q!r}")
+    if extent is not None:
+        extent = _positive("extent", extent)
 
     points = projected_support_points(
         grasp, sphere_directions(int(resolution)), norm=norm, subspace=subspace
@@ -518,7 +523,7 @@ def plot_wrench_space(
     origin.set_gid("jaxgws:origin")
     if q is not None and float(q) > 0:
         _draw_sphere(ax, float(q), color="tab:red", alpha=0.6)
-    _set_equal(ax, points)
+    _set_equal(ax, points if extent is None else np.array([[-extent] * 3, [extent] * 3]))
     names = ("f_x", "f_y", "f_z") if subspace == "force" else ("t_x", "t_y", "t_z")
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])

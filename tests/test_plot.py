@@ -159,10 +159,13 @@ def test_plot_wrench_space(tmp_path, grasp, subspace, norm):
     assert_png(fig, tmp_path / f"ws_{subspace}_{norm}.png")
 
 
-def test_plot_wrench_space_without_q(grasp):
+def test_plot_wrench_space_without_q_fixed_extent(grasp):
     contacts, normals, com, _ = grasp
-    fig = plot.plot_wrench_space(contacts, normals, com, mu=0.3, resolution=20)
+    fig = plot.plot_wrench_space(contacts, normals, com, mu=0.3, resolution=20, extent=5.0)
     assert plot.find_artists(fig, "jaxgws:ball") == []
+    assert fig.axes[0].get_xlim() == pytest.approx((-5.0, 5.0), rel=0.06)
+    with pytest.raises(ValueError, match="extent"):
+        plot.plot_wrench_space(contacts, normals, com, mu=0.3, resolution=20, extent=0.0)
 
 
 def test_projected_support_points_match_support_function(grasp):
