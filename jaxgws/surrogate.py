@@ -1,0 +1,318 @@
+"""A signed grasp-quality surrogate: informative outside force closure, equal to Q inside.
+
+Ferrari–Canny ``Q = min_{|u|=1} h(u)`` is 0 on every grasp that is not force closure, and so is its
+gradient: a random start that is not force closure gives an optimiser nothing to follow. With the
+contact values ``a_i(u)`` of :mod:`jaxgws.support` and ``m(u) = max_i a_i(u)`` define
+
+    s(u) = h(u) + min(0, m(u)),        S = min_{|u|=1} s(u).
+
+**Claim.** ``S = Q`` on force-closure grasps, and ``S = -dist(0, K) < 0`` otherwise, where
+``K = conv(D_1 u ... u D_n)`` is the hull of the contacts' *base disks* in wrench space,
+``D_i = {(f, lam r_i x f) : f = n_i + mu t, t . n_i = 0, |t| <= 1}``. The same holds for both
+norms (L-inf ``h = sum_i max(0, a_i)``, L1 ``h = max(0, m)``; for L1, ``s = m`` exactly).
+
+*Proof.* ``a_i(u)`` is the support function of ``D_i`` (the largest ``u . w`` over the truncated
+cone is attained on its base circle), so ``m(u) = max_i a_i(u)`` is the support function
+``h_K(u)`` of ``K``. For both norms ``h(u) > 0`` iff ``m(u) > 0`` (a sum or max of
+``max(0, a_i)`` is positive iff some ``a_i`` is), and where ``m(u) <= 0`` every ``a_i(u) <= 0`` so
+``h(u) = 0`` and ``s(u) = m(u)``.
+
+- Force closure means the origin is interior to the wrench set ``W``, i.e. ``h(u) > 0`` for every
+  unit ``u``; then ``m(u) > 0`` everywhere, ``min(0, m) = 0`` and ``s = h``: ``S = Q``.
+- Otherwise some unit ``u0`` has ``h(u0) = 0``, hence ``m(u0) <= 0`` and ``s(u0) = m(u0) <= 0``;
+  on the set where ``m >= 0`` we have ``s = h >= 0``, so ``S = min(0, min_{|u|=1} m(u))``. The
+  origin is not interior to ``K`` (a separating ``u0`` exists), and for a compact convex ``K`` not
+  containing the origin in its interior ``min_{|u|=1} h_K(u) = -dist(0, K)`` (minimax:
+  ``min_{|u|<=1} max_{w in K} u.w = max_{w in K} min_{|u|<=1} u.w = -min_{w in K} |w|``, and the
+  minimiser ``u = -w*/|w*|`` is a unit vector when ``w* != 0``). So ``S = -dist(0, K) <= 0``.
+
+Both branches are continuous and meet at 0 on the boundary of force closure (``Q -> 0`` and
+``dist(0, K) -> 0``), so ``S`` is a continuous signed measure of how far a grasp is from losing (or
+reaching) force closure, and it is negative on clearly non-force-closure grasps. Outside force
+closure ``-S`` is the distance to the convex set ``K``, so its minimisation over the unit *ball*
+is a convex problem and local descent finds it.
+
+**Gradients** (Danskin / envelope theorem): for a minimiser ``u*``, ``dS/dp = ds(u*; p)/dp`` with
+``u*`` held fixed. :func:`signed_quality` finds ``u*`` under ``stop_gradient`` with a batched
+multistart descent, then evaluates ``s`` at it, so ``jax.grad`` differentiates only one support
+evaluation. The descent is approximate: ``S`` it reports is an *upper bound* on the true minimum
+(``s`` of an actual unit direction), tight to a few 1e-3 relative on YCB grasps with the defaults.
+Use the exact solver (:mod:`jaxgws.quality`) for final scores.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxgws.grasp import NORMS, ArrayLike, Grasp, check_option, make_grasp
+from jaxgws.support import combine, contact_values
+
+
+class SignedQuality(NamedTuple):
+    """Signed surrogate of a batch of grasps with batch shape ``B``.
+
+    Attributes:
+      value: ``B`` surrogate ``S = s(u*)`` (upper bound on ``min_u s``); ``= Q`` (up to the
+        accuracy of the descent) on force-closure grasps, ``< 0`` outside force closure.
+      direction: ``B + (6,)`` unit minimising direction ``u*``.
+      directions: ``B + (K, 6)`` every start after descent (reuse them as warm starts).
+      force_closure: ``B`` bool, ``value > 0``.
+    """
+
+    value: jax.Array
+    direction: jax.Array
+    directions: jax.Array
+    force_closure: jax.Array
+
+
+def surrogate_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array:
+    """``s(u) = h(u) + min(0, max_i a_i(u))`` for one grasp and one direction ``u`` ``(6,)``."""
+    a = contact_values(u, grasp)
+    return combine(a, norm) + jnp.minimum(0.0, jnp.max(a))
+
+
+def _smooth_values(u: jax.Array, grasp: Grasp, width: jax.Array) -> jax.Array:
+    """Contact values with the tangential norm smoothed: ``v_n + sqrt(mu^2 |v_t|^2 + width^2)``."""
+    arms = grasp.torque_scale * (grasp.contacts - grasp.com)
+    v = u[:3] + jnp.cross(u[3:], arms)
+    vn = jnp.sum(v * grasp.normals, axis=-1)
+    vt = v - vn[:, None] * grasp.normals
+    twist = grasp.torsion * grasp.torque_scale * (grasp.normals @ u[3:])
+    sq = grasp.mu**2 * jnp.sum(vt * vt, axis=-1) + twist**2
+    return vn + jnp.sqrt(sq + width**2) - width
+
+
+def _smooth_surrogate(u: jax.Array, grasp: Grasp, norm: str, width: jax.Array) -> jax.Array:
+    """Smoothed ``s``: softplus hinges and a log-sum-exp max, all of width ``width``."""
+    a = _smooth_values(u, grasp, width)
+    soft_max = width * jax.nn.logsumexp(a / width)
+    if norm == "linf":
+        h = jnp.sum(width * jax.nn.softplus(a / width))
+    else:
+        h = width * jax.nn.softplus(soft_max / width)
+    return h + jnp.minimum(0.0, soft_max)
+
+
+def _unit(x: jax.Array) -> jax.Array:
+    sq = jnp.sum(x * x, axis=-1, keepdims=True)
+    ok = sq > 0
+    return jnp.where(
+        ok, x / jnp.sqrt(jnp.where(ok, sq, 1.0)), jnp.zeros_like(x).at[..., 0].set(1.0)
+    )
+
+
+def torque_weight(grasp: Grasp) -> jax.Array:
+    """Torque preconditioner ``tau = 1 / (lam * rms |p_i - com|)`` of one grasp."""
+    r = grasp.contacts - grasp.com
+    rms = jnp.sqrt(jnp.mean(jnp.sum(r * r, axis=-1)))
+    scale = grasp.torque_scale * rms
+    ok = scale > 1e-12
+    return jnp.where(ok, 1.0 / jnp.where(ok, scale, 1.0), 1.0)
+
+
+def to_direction(z: jax.Array, tau: jax.Array) -> jax.Array:
+    """Unit direction ``u = normalise(z_f, tau z_t)`` from preconditioned coordinates ``z``."""
+    return _unit(jnp.concatenate([z[..., :3], tau * z[..., 3:]], axis=-1))
+
+
+def from_direction(u: jax.Array, tau: jax.Array) -> jax.Array:
+    """Inverse of :func:`to_direction` (up to scale): ``z = normalise(u_f, u_t / tau)``."""
+    return _unit(jnp.concatenate([u[..., :3], u[..., 3:] / tau], axis=-1))
+
+
+def descend(
+    z: jax.Array,
+    grasp: Grasp,
+    *,
+    norm: str = "linf",
+    iters: int = 300,
+    lr: float = 0.1,
+    lr_final: float = 1e-4,
+    smoothing: float = 0.3,
+    smoothing_final: float = 1e-4,
+) -> tuple[jax.Array, jax.Array]:
+    """Multistart smoothed descent of ``s`` over unit directions for ONE grasp (no gradient out).
+
+    Each start ``z_k`` (preconditioned coordinates, see :func:`to_direction`) takes Adam steps
+    on the unit sphere along the tangential gradient of the smoothed surrogate, whose width follows
+    the current value (``w |s|``, ``w`` decaying geometrically from ``smoothing`` to
+    ``smoothing_final``: continuation toward the kinks), with a learning rate decaying
+    geometrically from ``lr`` to ``lr_final``. The best point of each path, by the exact
+    ``s``, is returned.
+
+    Args:
+      z: ``(K, 6)`` starts.
+
+    Returns:
+      ``(z (K, 6), values (K,))``: the best point of each start and its exact ``s``.
+    """
+    grasp = jax.tree_util.tree_map(jax.lax.stop_gradient, grasp)
+    tau = torque_weight(grasp)
+    dtype = z.dtype
+    decay = (lr_final / lr) ** (1.0 / max(iters - 1, 1))
+    sdecay = (smoothing_final / smoothing) ** (1.0 / max(iters - 1, 1))
+    b1, b2, eps = 0.9, 0.999, 1e-12
+
+    def exact(zk: jax.Array) -> jax.Array:
+        return surrogate_value(to_direction(zk, tau), grasp, norm)
+
+    def smooth(zk: jax.Array, width: jax.Array) -> jax.Array:
+        return _smooth_surrogate(to_direction(zk, tau), grasp, norm, width)
+
+    def step_one(state: tuple[jax.Array, ...], t: jax.Array) -> tuple[jax.Array, ...]:
+        zk, m, v, fk, best_z, best_f = state
+        width = smoothing * sdecay**t * jnp.abs(fk) + 1e-12
+        g = jax.grad(smooth)(zk, width)
+        g = g - (g @ zk) * zk
+        m = b1 * m + (1 - b1) * g
+        v = b2 * v + (1 - b2) * g * g
+        mh = m / (1 - b1 ** (t + 1))
+        vh = v / (1 - b2 ** (t + 1))
+        rate = lr * decay**t
+        zk = _unit(zk - rate * mh / (jnp.sqrt(vh) + eps))
+        fk = exact(zk)
+        better = fk < best_f
+        best_z = jnp.where(better, zk, best_z)
+        best_f = jnp.where(better, fk, best_f)
+        return zk, m, v, fk, best_z, best_f
+
+    z = _unit(jax.lax.stop_gradient(z))
+    f0 = jax.vmap(exact)(z)
+    zeros = jnp.zeros_like(z)
+    state = (z, zeros, zeros, f0, z, f0)
+
+    def body(carry: tuple[jax.Array, ...], t: jax.Array) -> tuple[tuple[jax.Array, ...], None]:
+        return jax.vmap(step_one, in_axes=(0, None))(carry, t), None
+
+    state, _ = jax.lax.scan(body, state, jnp.arange(iters, dtype=dtype))
+    return state[4], state[5]
+
+
+class TrackState(NamedTuple):
+    """Directions tracked across the steps of an outer optimisation, for ONE grasp.
+
+    Attributes:
+      z: ``(K, 6)`` unit preconditioned directions (see :func:`to_direction`).
+      m, v: ``(K, 6)`` Adam moments of each direction.
+      count: ``()`` Adam steps taken so far.
+    """
+
+    z: jax.Array
+    m: jax.Array
+    v: jax.Array
+    count: jax.Array
+
+
+def init_track(z: jax.Array) -> TrackState:
+    """Tracking state with fresh Adam moments at the ``(K, 6)`` directions ``z``."""
+    z = _unit(z)
+    return TrackState(z, jnp.zeros_like(z), jnp.zeros_like(z), jnp.zeros((), z.dtype))
+
+
+def track(
+    state: TrackState,
+    grasp: Grasp,
+    *,
+    norm: str = "linf",
+    iters: int = 4,
+    lr: float = 0.02,
+    smoothing: float = 0.02,
+) -> tuple[TrackState, jax.Array]:
+    """A few Adam steps of every tracked direction on the smoothed ``s`` of the (moved) grasp.
+
+    The cheap inner loop of grasp synthesis: contacts move a little per outer step, so the
+    minimisers move a little too, and each direction keeps descending from where it was (with its
+    Adam moments). No gradient flows out.
+
+    Returns:
+      ``(state, values (K,))`` with the exact ``s`` of each direction after the steps.
+    """
+    grasp = jax.tree_util.tree_map(jax.lax.stop_gradient, grasp)
+    tau = torque_weight(grasp)
+    b1, b2, eps = 0.9, 0.999, 1e-12
+
+    def exact(zk: jax.Array) -> jax.Array:
+        return surrogate_value(to_direction(zk, tau), grasp, norm)
+
+    def smooth(zk: jax.Array, width: jax.Array) -> jax.Array:
+        return _smooth_surrogate(to_direction(zk, tau), grasp, norm, width)
+
+    def one(zk, m, v, t):
+        width = smoothing * jnp.abs(exact(zk)) + 1e-12
+        g = jax.grad(smooth)(zk, width)
+        g = g - (g @ zk) * zk
+        m = b1 * m + (1 - b1) * g
+        v = b2 * v + (1 - b2) * g * g
+        mh = m / (1 - b1 ** (t + 1))
+        vh = v / (1 - b2 ** (t + 1))
+        return _unit(zk - lr * mh / (jnp.sqrt(vh) + eps)), m, v
+
+    def body(s: TrackState, _: None) -> tuple[TrackState, None]:
+        z, m, v = jax.vmap(one, in_axes=(0, 0, 0, None))(s.z, s.m, s.v, s.count)
+        return TrackState(z, m, v, s.count + 1), None
+
+    state = jax.tree_util.tree_map(jax.lax.stop_gradient, state)
+    state, _ = jax.lax.scan(body, state, None, length=iters)
+    return state, jax.vmap(exact)(state.z)
+
+
+def random_starts(key: jax.Array, count: int, dtype: jnp.dtype = jnp.float32) -> jax.Array:
+    """``(count, 6)`` uniformly random unit vectors (preconditioned coordinates)."""
+    return _unit(jax.random.normal(key, (count, 6), dtype=dtype))
+
+
+def signed_quality(
+    contacts: ArrayLike,
+    normals: ArrayLike,
+    com: ArrayLike,
+    *,
+    mu: ArrayLike,
+    norm: str = "linf",
+    torque_scale: ArrayLike = 1.0,
+    starts: int = 32,
+    iters: int = 300,
+    seed: int = 0,
+) -> SignedQuality:
+    """Signed surrogate ``S`` of a batch of grasps, differentiable w.r.t. contacts and normals.
+
+    Args:
+      contacts, normals: ``(..., n, 3)``; normals point into the object.
+      com: ``(3,)`` or ``(..., 3)``.
+      mu, torque_scale: scalars or batch-shaped.
+      norm: ``"linf"`` or ``"l1"``.
+      starts, iters: random starts per grasp and descent steps (see :func:`descend`).
+      seed: seed of the random starts.
+
+    Returns:
+      :class:`SignedQuality`. ``jax.grad`` of ``value`` is the Danskin gradient ``ds(u*)/dp``.
+    """
+    norm = check_option("norm", norm, NORMS)
+    if int(starts) < 1 or int(iters) < 0:
+        raise ValueError(f"starts must be >= 1 and iters >= 0, got {starts}, {iters}")
+    g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale)
+    batch = g.batch_shape
+    flat = g.flatten()
+    count = flat.contacts.shape[0]
+    keys = jax.random.split(jax.random.PRNGKey(seed), max(count, 1))[:count]
+    dtype = flat.contacts.dtype
+    z0 = jax.vmap(lambda k: random_starts(k, int(starts), dtype))(keys)
+    res = _signed_kernel(flat, z0, norm, int(iters))
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
+
+
+def _signed_one(grasp: Grasp, z0: jax.Array, norm: str, iters: int):
+    z, values = descend(z0, grasp, norm=norm, iters=iters)
+    tau = jax.lax.stop_gradient(torque_weight(grasp))
+    dirs = to_direction(z, tau)
+    best = jax.lax.stop_gradient(dirs[jnp.argmin(values)])
+    value = surrogate_value(best, grasp, norm)
+    return SignedQuality(value, best, dirs, value > 0)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _signed_kernel(grasp: Grasp, z0: jax.Array, norm: str, iters: int):
+    return jax.vmap(_signed_one, in_axes=(0, 0, None, None))(grasp, z0, norm, iters)
