@@ -198,19 +198,22 @@ class TrackState(NamedTuple):
     Attributes:
       z: ``(K, 6)`` unit preconditioned directions (see :func:`to_direction`).
       m, v: ``(K, 6)`` Adam moments of each direction.
+      eta: ``(K,)`` step length of each direction (grows by 1.2 on success, halves on failure).
       count: ``()`` Adam steps taken so far.
     """
 
     z: jax.Array
     m: jax.Array
     v: jax.Array
+    eta: jax.Array
     count: jax.Array
 
 
-def init_track(z: jax.Array) -> TrackState:
+def init_track(z: jax.Array, eta: float = 0.02) -> TrackState:
     """Tracking state with fresh Adam moments at the ``(K, 6)`` directions ``z``."""
     z = _unit(z)
-    return TrackState(z, jnp.zeros_like(z), jnp.zeros_like(z), jnp.zeros((), z.dtype))
+    zeros = jnp.zeros_like(z)
+    return TrackState(z, zeros, zeros, jnp.full(z.shape[:1], eta, z.dtype), jnp.zeros((), z.dtype))
 
 
 def track(
@@ -226,7 +229,9 @@ def track(
 
     The cheap inner loop of grasp synthesis: contacts move a little per outer step, so the
     minimisers move a little too, and each direction keeps descending from where it was (with its
-    Adam moments). No gradient flows out.
+    Adam moments). A step is kept only if the exact ``s`` decreases; its length ``eta`` then grows
+    (up to ``lr``), else it halves, so the values never increase for a fixed grasp and the steps
+    shrink to the sharpness of the minimum. No gradient flows out.
 
     Returns:
       ``(state, values (K,))`` with the exact ``s`` of each direction after the steps.
@@ -241,19 +246,24 @@ def track(
     def smooth(zk: jax.Array, width: jax.Array) -> jax.Array:
         return _smooth_surrogate(to_direction(zk, tau), grasp, norm, width)
 
-    def one(zk, m, v, t):
-        width = smoothing * jnp.abs(exact(zk)) + 1e-12
+    def one(zk, m, v, ek, t):
+        fk = exact(zk)
+        width = smoothing * jnp.abs(fk) + 1e-12
         g = jax.grad(smooth)(zk, width)
         g = g - (g @ zk) * zk
         m = b1 * m + (1 - b1) * g
         v = b2 * v + (1 - b2) * g * g
         mh = m / (1 - b1 ** (t + 1))
         vh = v / (1 - b2 ** (t + 1))
-        return _unit(zk - lr * mh / (jnp.sqrt(vh) + eps)), m, v
+        trial = _unit(zk - ek * mh / (jnp.sqrt(vh) + eps))
+        better = exact(trial) < fk
+        zk = jnp.where(better, trial, zk)
+        ek = jnp.where(better, jnp.minimum(1.2 * ek, lr), jnp.maximum(0.5 * ek, 1e-6))
+        return zk, m, v, ek
 
     def body(s: TrackState, _: None) -> tuple[TrackState, None]:
-        z, m, v = jax.vmap(one, in_axes=(0, 0, 0, None))(s.z, s.m, s.v, s.count)
-        return TrackState(z, m, v, s.count + 1), None
+        z, m, v, eta = jax.vmap(one, in_axes=(0, 0, 0, 0, None))(s.z, s.m, s.v, s.eta, s.count)
+        return TrackState(z, m, v, eta, s.count + 1), None
 
     state = jax.tree_util.tree_map(jax.lax.stop_gradient, state)
     state, _ = jax.lax.scan(body, state, None, length=iters)
