@@ -1,0 +1,104 @@
+"""Data-parallel batches: padding, one-device equivalence, and two CPU devices in a subprocess."""
+
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxgws.grasp import make_grasp
+from jaxgws.sharding import pad_rows, padded_size, shard_batch, sharded
+from jaxgws.support import support_value
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _support_fn(contacts, normals, mu):
+    """Per-grasp support value in a fixed direction plus a per-grasp sum: two outputs."""
+    g = make_grasp(contacts, normals, jnp.zeros(3), mu=mu)
+    u = jnp.arange(1.0, 7.0) / jnp.sqrt(91.0)
+    h = jax.vmap(lambda one: support_value(u, one))(g)
+    return {"h": h, "s": jnp.sum(contacts, axis=(1, 2))}
+
+
+def _batch(k, n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(k, n, 3)), rng.normal(size=(k, n, 3)), rng.uniform(0.2, 0.8, k)
+
+
+def test_padding_helpers():
+    assert [padded_size(s, 4) for s in (1, 4, 5, 8, 0)] == [4, 4, 8, 8, 4]
+    x = np.arange(6).reshape(3, 2)
+    np.testing.assert_array_equal(pad_rows(x, 5), [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]])
+    assert pad_rows(x, 3) is x
+    with pytest.raises(ValueError):
+        pad_rows(x, 2)
+
+
+def test_matches_plain_jit_and_trims_padding():
+    c, n, mu = _batch(7)
+    expected = jax.jit(_support_fn)(c, n, mu)
+    fn = sharded(_support_fn)
+    got = fn(c, n, mu, size=16)
+    assert got["h"].shape == (7,) and isinstance(got["h"], np.ndarray)
+    np.testing.assert_array_equal(got["h"], np.asarray(expected["h"]))
+    np.testing.assert_array_equal(
+        shard_batch(_support_fn, c, n, mu)["s"], np.asarray(expected["s"])
+    )
+    # A shorter chunk padded to the same size reuses the executable.
+    fn(c[:3], n[:3], mu[:3], size=16)
+    assert len(fn._compiled) == 1
+
+
+def test_rejects_mismatched_or_empty_batches():
+    c, n, mu = _batch(4)
+    with pytest.raises(ValueError, match="leading batch axis"):
+        shard_batch(_support_fn, c, n[:3], mu)
+    with pytest.raises(ValueError, match="empty"):
+        shard_batch(_support_fn, c[:0], n[:0], mu[:0])
+
+
+_TWO_DEVICES = textwrap.dedent(
+    """
+    import jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    assert len(jax.devices()) == 2, jax.devices()
+    from jaxgws.mesh import load_mesh
+    from jaxgws.sampling import sample_grasps
+    from jaxgws.sharding import sharded
+    from jaxgws.quality import ferrari_canny
+
+    mesh = load_mesh("011_banana")
+    g = sample_grasps(mesh, 3, 13, method="antipodal", seed=4)  # odd: exercises the padding
+    def q(c, n):
+        return ferrari_canny(c, n, mesh.com, mu=0.3)
+    two = sharded(q)
+    one = sharded(q, devices=jax.devices()[:1])
+    assert two.n_devices == 2 and one.n_devices == 1
+    a, b = two(g.contacts, g.normals), one(g.contacts, g.normals)
+    assert a.shape == (13,)
+    assert np.array_equal(a, b), np.max(np.abs(a - b))
+    print("OK", float(np.sum(a > 0)))
+    """
+)
+
+
+def test_two_cpu_devices_give_identical_results():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    run = subprocess.run(
+        [sys.executable, "-c", _TWO_DEVICES],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.startswith("OK")
