@@ -1,0 +1,214 @@
+"""The command line: round trips through `python -m jaxgws`, bad files, interrupted runs.
+
+Subprocesses cost a JAX import and a compilation each, so only the round trips use them; error
+handling and resuming call :func:`jaxgws.cli.main` in this process.
+"""
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxgws import cli
+from jaxgws.mesh import load_mesh
+from jaxgws.sampling import sample_grasps
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+MU = 0.3
+
+
+def _run(*args, cwd):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    env["JAX_PLATFORMS"] = "cpu"
+    return subprocess.run(
+        [sys.executable, "-m", "jaxgws", *map(str, args)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+@pytest.fixture(scope="module")
+def banana():
+    return load_mesh("011_banana")
+
+
+@pytest.fixture(scope="module")
+def grasps(banana):
+    return sample_grasps(banana, 3, 24, method="antipodal", seed=5)
+
+
+@pytest.fixture(scope="module")
+def expected(banana, grasps):
+    from jaxgws.quality import quality
+
+    r = quality(grasps.contacts, grasps.normals, banana.com, mu=MU)
+    return np.asarray(r.q), np.asarray(r.force_closure)
+
+
+def _check_close(q, fc, expected):
+    # Same solver, other batch sizes/padding: equal up to rounding.
+    np.testing.assert_allclose(q, expected[0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(fc, expected[1])
+
+
+def test_sample_then_score_npz(tmp_path, banana):
+    run = _run("sample", "--mesh", "011_banana", "--contacts", 3, "--count", 24,
+               "--method", "antipodal", "--seed", 5, "-o", "g.npz", cwd=tmp_path)  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    with np.load(tmp_path / "g.npz") as d:
+        assert d["contacts"].shape == (24, 3, 3) and d["normals"].shape == (24, 3, 3)
+        np.testing.assert_allclose(d["com"], banana.com)
+        assert float(d["mu"]) == MU
+        stored = sample_grasps(banana, 3, 24, method="antipodal", seed=5)
+        np.testing.assert_array_equal(d["contacts"], stored.contacts)
+    run = _run("score", "g.npz", "--chunk", 10, "-o", "r.npz", cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert "scored 24 grasps" in run.stderr
+    assert not (tmp_path / "r.npz.partial").exists()
+    from jaxgws.quality import quality
+
+    with np.load(tmp_path / "r.npz") as d:
+        r = quality(stored.contacts, stored.normals, banana.com, mu=MU)
+        _check_close(d["q"], d["force_closure"], (np.asarray(r.q), np.asarray(r.force_closure)))
+
+
+def test_score_csv_round_trip(tmp_path, banana, grasps, expected):
+    cli.write_grasps(str(tmp_path / "g.csv"), grasps.contacts, grasps.normals, banana.com, MU)
+    header = (tmp_path / "g.csv").read_text().splitlines()[0]
+    assert header.startswith("p0x,p0y,p0z,n0x,n0y,n0z,p1x")
+    run = _run("score", "g.csv", "--mesh", "011_banana", "--mu", MU, "-o", "r.csv", cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    lines = (tmp_path / "r.csv").read_text().splitlines()
+    assert lines[0] == "index,q,force_closure" and len(lines) == 25
+    table = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    np.testing.assert_array_equal(table[:, 0], np.arange(24))
+    _check_close(table[:, 1], table[:, 2].astype(bool), expected)
+
+
+def test_demo_writes_png(tmp_path):
+    run = _run("demo", "--count", 64, "-o", "demo.png", cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert "grasps/s" in run.stdout and "force closure" in run.stdout
+    assert (tmp_path / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_after_interruption(tmp_path, banana, grasps, expected, capsys):
+    src = tmp_path / "g.npz"
+    np.savez(src, contacts=grasps.contacts, normals=grasps.normals, com=banana.com, mu=MU)
+    out = tmp_path / "r.npz"
+    args = ["score", str(src), "--chunk", "8", "-o", str(out), "--quiet"]
+    assert cli.main(args + ["--stop-after-chunks", "1"]) == 3
+    partial = tmp_path / "r.npz.partial"
+    assert sorted(p.name for p in partial.iterdir()) == ["chunk_000000.npz", "manifest.json"]
+    assert not out.exists()
+    first = (partial / "chunk_000000.npz").stat().st_mtime_ns
+
+    assert cli.main(args) == 2  # refuses to overwrite an unfinished run without --resume
+    assert "--resume" in capsys.readouterr().err
+    assert cli.main(args + ["--resume", "--chunk", "6"]) == 2
+    assert "chunk" in capsys.readouterr().err  # other chunking than the run being resumed
+
+    assert cli.main(args + ["--resume", "--stop-after-chunks", "1"]) == 3
+    assert len(list(partial.glob("chunk_*.npz"))) == 2
+    assert (partial / "chunk_000000.npz").stat().st_mtime_ns == first  # done chunks are kept
+    assert cli.main(args + ["--resume"]) == 0
+    assert not partial.exists()
+    with np.load(out) as d:
+        _check_close(d["q"], d["force_closure"], expected)
+
+
+def _error(capsys, *args):
+    code = cli.main(["score", *map(str, args)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "Traceback" not in err
+    return err
+
+
+def test_bad_files_give_clear_messages(tmp_path, grasps, capsys):
+    out = tmp_path / "r.npz"
+    csv = tmp_path / "g.csv"
+    cli.write_grasps(str(csv), grasps.contacts[:3], grasps.normals[:3], np.zeros(3), MU)
+    lines = csv.read_text().splitlines()
+
+    bad = tmp_path / "bad_value.csv"
+    fields = lines[2].split(",")
+    fields[4] = "abc"
+    bad.write_text("\n".join([lines[0], lines[1], ",".join(fields)]) + "\n")
+    err = _error(capsys, bad, "--com", 0, 0, 0, "-o", out)
+    assert "bad_value.csv: line 3, column 'n0y'" in err and "'abc'" in err
+
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join([lines[0], lines[1], ",".join(fields[:-1])]) + "\n")
+    err = _error(capsys, short, "--com", 0, 0, 0, "-o", out)
+    assert "short.csv: line 3: expected 18 fields, got 17" in err
+
+    header = tmp_path / "header.csv"
+    header.write_text("p0x,p0y,p0z,n0x,n0y,nz\n1,2,3,4,5,6\n")
+    err = _error(capsys, header, "--com", 0, 0, 0, "-o", out)
+    assert "header.csv" in err and "unknown column 'nz'" in err
+
+    zero = tmp_path / "zero.npz"
+    normals = grasps.normals.copy()
+    normals[4, 1] = 0.0
+    np.savez(zero, contacts=grasps.contacts, normals=normals)
+    err = _error(capsys, zero, "--com", 0, 0, 0, "-o", out)
+    assert "zero.npz: grasp 4: the normal of contact 1 has zero length" in err
+
+    nan = tmp_path / "nan.csv"
+    fields = lines[2].split(",")
+    fields[0] = "nan"
+    nan.write_text("\n".join([lines[0], lines[1], ",".join(fields)]) + "\n")
+    err = _error(capsys, nan, "--com", 0, 0, 0, "-o", out)
+    assert "nan.csv: line 3 (grasp 1): contacts contain NaN" in err
+
+    no_com = tmp_path / "nocom.npz"
+    np.savez(no_com, contacts=grasps.contacts, normals=grasps.normals)
+    assert "--mesh or --com" in _error(capsys, no_com, "-o", out)
+
+    missing = tmp_path / "missing.npz"
+    np.savez(missing, contacts=grasps.contacts)
+    assert "missing.npz: missing array(s) normals" in _error(capsys, missing, "-o", out)
+
+    wrong = tmp_path / "wrong.npy"
+    np.save(wrong, np.zeros((4, 3, 5)))
+    assert "wrong.npy: expected an array of shape (k, n, 6)" in _error(capsys, wrong, "-o", out)
+
+    junk = tmp_path / "junk.npz"
+    junk.write_text("hello")
+    assert "junk.npz: not an .npz file" in _error(capsys, junk, "--com", 0, 0, 0, "-o", out)
+
+    assert "nothere.csv: no such file" in _error(capsys, tmp_path / "nothere.csv", "-o", out)
+    assert "must end in one of" in _error(capsys, csv, "--com", 0, 0, 0, "-o", tmp_path / "r.txt")
+    assert "unknown bundled object" in _error(capsys, csv, "--mesh", "banana", "-o", out)
+    assert not out.exists()
+
+
+def test_npy_layouts_read_the_same(tmp_path, grasps):
+    flat = tmp_path / "flat.npy"
+    np.save(flat, np.concatenate([grasps.contacts, grasps.normals], axis=-1))
+    rec = tmp_path / "rec.npy"
+    dtype = np.dtype([("contacts", "f8", (3, 3)), ("normals", "f8", (3, 3))])
+    table = np.zeros(len(grasps.contacts), dtype=dtype)
+    table["contacts"], table["normals"] = grasps.contacts, grasps.normals
+    np.save(rec, table)
+    for path in (flat, rec):
+        g = cli.read_grasps(str(path))
+        np.testing.assert_array_equal(g.contacts, grasps.contacts)
+        np.testing.assert_array_equal(g.normals, grasps.normals)
+
+
+def test_help_lists_commands(capsys):
+    assert cli.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    for name in ("demo", "score", "sample"):
+        assert name in text
+    assert "p0x,p0y,p0z,n0x,n0y,n0z" in text
+    assert cli.main([]) == 2
