@@ -322,9 +322,14 @@ def _exact_q(contacts, normals, com, *, mu, norm, torque_scale):
 
 @functools.lru_cache(maxsize=32)
 def default_optimizer(length: float, steps: int, lr: float | None = None):
-    """Adam on contact positions: ``lr = 0.01 * length`` per step, cosine-decayed to 5%."""
-    lr = 0.01 * float(length) if lr is None else float(lr)
-    return optax.adam(optax.cosine_decay_schedule(lr, max(int(steps), 1), alpha=0.05))
+    """Adam on contact positions, cosine-decayed to 5% over ``steps``.
+
+    Default ``lr = clip(3 / steps, 0.002, 0.05) * length`` (``0.01 * length`` for 300 steps): the
+    contacts can travel a few characteristic lengths over the run whatever its length.
+    """
+    if lr is None:
+        lr = float(np.clip(3.0 / max(int(steps), 1), 0.002, 0.05)) * float(length)
+    return optax.adam(optax.cosine_decay_schedule(float(lr), max(int(steps), 1), alpha=0.05))
 
 
 def optimize(
@@ -361,7 +366,7 @@ def optimize(
       mu, norm, torque_scale: friction coefficient, ``"linf"`` or ``"l1"``, torque scale (1/m).
       optimizer: an optax transformation applied to the (per-grasp normalised) loss gradient with
         respect to the ``(batch, n, 3)`` contact positions; default :func:`default_optimizer`.
-      lr: learning rate (m per step) of the default optimiser; default ``0.01 * mesh.length``.
+      lr: learning rate (m per step) of the default optimiser (see :func:`default_optimizer`).
       seed: seed of the random starts and of the initial directions.
       min_distance: smallest allowed distance (m) between two contacts (hinge penalty).
       region: reachable region, a box ``(lo, hi)`` or a sphere ``(centre, radius)`` (hinge

@@ -1,0 +1,213 @@
+"""``jaxgws synth``: optimise grasps on a mesh and save the best ones.
+
+    jaxgws synth --mesh 011_banana --contacts 3 --batch 256 --steps 300 -o best.npz
+
+writes ``best.npz`` (the ``--keep`` best grasps: ``contacts``, ``normals`` ``(k, n, 3)`` inward,
+``faces``, ``q``, ``force_closure``, ``com``, ``mu``, ``torque_scale``, ``norm``, ``mesh``; readable
+by ``jaxgws score``), ``best.png`` (the best grasp on the mesh) and ``best_q.png`` (the
+optimisation curves). JAX is imported inside :func:`run` only, so ``jaxgws --help`` stays fast.
+
+Registered with :func:`jaxgws.cli.command` when ``jaxgws.cli`` loads its extensions; also usable
+on its own through :func:`add_parser` and :func:`run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+HELP = "optimise grasps on a mesh surface by gradient ascent on Q"
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``synth``."""
+    p.add_argument("--mesh", required=True, help="bundled object id or mesh file")
+    p.add_argument("--contacts", type=int, default=3, help="contacts per grasp (default 3)")
+    p.add_argument("--batch", type=int, default=256, help="grasps optimised in parallel")
+    p.add_argument("--steps", type=int, default=300, help="optimisation steps")
+    p.add_argument("--mu", type=float, default=0.3, help="friction coefficient (default 0.3)")
+    p.add_argument("--norm", choices=("linf", "l1"), default="linf")
+    p.add_argument("--torque-scale", type=float, default=1.0, help="lambda (1/m), default 1")
+    p.add_argument("--lr", type=float, default=None, help="Adam step (m); default 0.01 * length")
+    p.add_argument("--min-distance", type=float, default=0.0, help="least contact spacing (m)")
+    region = p.add_mutually_exclusive_group()
+    region.add_argument(
+        "--box", nargs=6, type=float, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+        help="reachable box (m): lower then upper corner",
+    )  # fmt: skip
+    region.add_argument(
+        "--sphere", nargs=4, type=float, metavar=("X", "Y", "Z", "R"),
+        help="reachable sphere (m): centre and radius",
+    )  # fmt: skip
+    p.add_argument("--normals", choices=("smooth", "face"), default="smooth")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--keep", type=int, default=1, help="best grasps written (default 1)")
+    p.add_argument("-o", "--output", default="best.npz", help="output .npz (default best.npz)")
+    p.add_argument("--no-plot", action="store_true", help="do not write the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``synth`` to an argparse ``subparsers`` object and return its parser."""
+    p = subparsers.add_parser("synth", help=HELP, description=HELP)
+    configure(p)
+    p.set_defaults(_run=run)
+    return p
+
+
+class _UserError(Exception):
+    pass
+
+
+def _error(message: str) -> Exception:
+    try:
+        from jaxgws.cli import CliError
+    except ImportError:  # pragma: no cover - cli.py always ships with the package
+        return _UserError(message)
+    return CliError(message)
+
+
+def _save_png(fig, path: str) -> None:
+    try:
+        from jaxgws.plot import save_figure
+    except ImportError:
+        fig.savefig(path, dpi=100)
+    else:
+        save_figure(fig, path)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def _plots(mesh, res, best: int, mu: float, stem: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from jaxgws import plot
+
+    q = float(res.q[best])
+    fig = plot.plot_grasp(
+        mesh,
+        res.contacts[best],
+        res.normals[best],
+        mu=mu,
+        title=f"{mesh.name}: best of {len(res.q)}, Q = {q:.3g}",
+    )
+    paths = [f"{stem}.png", f"{stem}_q.png"]
+    _save_png(fig, paths[0])
+    _save_png(plot.plot_q_curves(res.q_history), paths[1])
+    return paths
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``synth``; returns the exit status."""
+    if args.contacts < 2:
+        raise _error(f"--contacts must be >= 2, got {args.contacts}")
+    for name in ("batch", "steps", "keep"):
+        if getattr(args, name) < 1:
+            raise _error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if not args.mu > 0:
+        raise _error(f"--mu must be > 0, got {args.mu}")
+    if not args.output.endswith(".npz"):
+        raise _error(f"--output must end in .npz, got {args.output}")
+    folder = os.path.dirname(os.path.abspath(args.output))
+    if not os.path.isdir(folder):
+        raise _error(f"output folder does not exist: {folder}")
+    region = None
+    if args.box is not None:
+        region = (np.array(args.box[:3]), np.array(args.box[3:]))
+    elif args.sphere is not None:
+        region = (np.array(args.sphere[:3]), float(args.sphere[3]))
+
+    import jax
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    from tqdm.auto import tqdm
+
+    from jaxgws.mesh import load_mesh
+    from jaxgws.synthesis import optimize
+
+    try:
+        mesh = load_mesh(args.mesh)
+    except ValueError as err:
+        raise _error(str(err)) from err
+
+    bar = tqdm(
+        total=args.steps,
+        unit="step",
+        file=sys.stderr,
+        disable=args.quiet,
+        dynamic_ncols=True,
+        desc=f"synth {mesh.name}",
+    )
+
+    def callback(done: int, values: np.ndarray) -> None:
+        bar.set_postfix(fc=f"{np.mean(values > 0):.0%}", best=f"{np.max(values):.3g}")
+        bar.update(done - bar.n)
+
+    start = time.perf_counter()
+    try:
+        res = optimize(
+            mesh,
+            args.contacts,
+            batch=args.batch,
+            steps=args.steps,
+            mu=args.mu,
+            norm=args.norm,
+            lr=args.lr,
+            seed=args.seed,
+            torque_scale=args.torque_scale,
+            min_distance=args.min_distance,
+            region=region,
+            normals=args.normals,
+            chunk=max(1, min(25, args.steps // 20 or 1)),
+            callback=callback,
+        )
+    except ValueError as err:
+        raise _error(str(err)) from err
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - start
+
+    score = np.where(res.feasible, res.q, -1.0)
+    order = np.argsort(-score, kind="stable")[: args.keep]
+    np.savez(
+        args.output,
+        contacts=res.contacts[order],
+        normals=res.normals[order],
+        faces=res.faces[order],
+        q=res.q[order],
+        force_closure=res.force_closure[order],
+        feasible=res.feasible[order],
+        com=np.asarray(mesh.com),
+        mu=np.float64(args.mu),
+        torque_scale=np.float64(args.torque_scale),
+        norm=np.array(args.norm),
+        mesh=np.array(mesh.name),
+    )
+    written = [args.output]
+    if not args.no_plot:
+        stem = args.output[: -len(".npz")]
+        written += _plots(mesh, res, int(order[0]), args.mu, stem)
+    if not args.quiet:
+        print(
+            f"{mesh.name}: {args.batch} grasps x {args.steps} steps in {elapsed:.1f} s; "
+            f"force closure {res.force_closure.mean():.0%}, median Q {np.median(res.q):.4g}, "
+            f"best Q {res.q[order[0]]:.4g}",
+            file=sys.stderr,
+        )
+        print("wrote " + ", ".join(written), file=sys.stderr)
+    return 0
+
+
+try:  # register with the jaxgws CLI when it is importable (it imports this module itself)
+    from jaxgws.cli import command as _command
+except ImportError:  # pragma: no cover
+    pass
+else:
+    _command("synth", HELP, configure)(run)
