@@ -67,52 +67,43 @@ def _safe_div(num: jax.Array, den: jax.Array, fallback: float = 0.0) -> jax.Arra
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), fallback)
 
 
+def _segment(p: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """Parameter ``t`` in [0, 1] of the point of segment ``ab`` closest to ``p`` (0 if a == b)."""
+    ab = b - a
+    return jnp.clip(_safe_div((p - a) @ ab, ab @ ab), 0.0, 1.0)
+
+
 def closest_point_triangle(p: jax.Array, tri: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Exact closest point of triangle ``tri`` (``(3, 3)``, rows a, b, c) to ``p`` (``(3,)``).
 
-    Branch-free form of the Voronoi-region test (vertex, edge or interior region of the triangle;
-    Ericson, *Real-Time Collision Detection*, sec. 5.1.5): every region's answer is computed and the
-    right one selected with ``where``. Degenerate triangles (repeated or collinear vertices) fall
-    back to the best vertex or edge point.
+    Branch-free: when the projection of ``p`` onto the triangle's plane falls inside the triangle
+    it is the answer; otherwise the closest point lies on the boundary, the nearest of the three
+    edges' closest points. Both candidates are computed and the nearer valid one is selected with
+    ``where``. Degenerate triangles (repeated or collinear vertices) have no interior candidate
+    and reduce exactly to the nearest point of their edges.
 
     Returns:
-      ``(point (3,), bary (3,))`` with ``point = bary @ tri`` and ``bary >= 0``, ``sum(bary) = 1``.
+      ``(point (3,), bary (3,))`` with ``point = bary @ tri``, ``bary >= 0``, ``sum(bary) = 1``.
     """
     a, b, c = tri[0], tri[1], tri[2]
-    ab, ac = b - a, c - a
-    ap, bp, cp = p - a, p - b, p - c
-    d1, d2 = ab @ ap, ac @ ap
-    d3, d4 = ab @ bp, ac @ bp
-    d5, d6 = ab @ cp, ac @ cp
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-
-    one, zero = jnp.ones_like(d1), jnp.zeros_like(d1)
-    # Interior: barycentrics from the signed sub-areas.
-    den = va + vb + vc
-    v_in = _safe_div(vb, den, 1.0 / 3.0)
-    w_in = _safe_div(vc, den, 1.0 / 3.0)
-    bary = jnp.stack([1.0 - v_in - w_in, v_in, w_in])
-    # Edge BC.
-    e_bc = d4 - d3
-    f_bc = d5 - d6
-    t_bc = jnp.clip(_safe_div(e_bc, e_bc + f_bc), 0.0, 1.0)
-    in_bc = (va <= 0) & (e_bc >= 0) & (f_bc >= 0)
-    bary = jnp.where(in_bc, jnp.stack([zero, 1.0 - t_bc, t_bc]), bary)
-    # Edge AC.
-    t_ac = jnp.clip(_safe_div(d2, d2 - d6), 0.0, 1.0)
-    in_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    bary = jnp.where(in_ac, jnp.stack([1.0 - t_ac, zero, t_ac]), bary)
-    # Vertex C.
-    bary = jnp.where((d6 >= 0) & (d5 <= d6), jnp.stack([zero, zero, one]), bary)
-    # Edge AB.
-    t_ab = jnp.clip(_safe_div(d1, d1 - d3), 0.0, 1.0)
-    in_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    bary = jnp.where(in_ab, jnp.stack([1.0 - t_ab, t_ab, zero]), bary)
-    # Vertex B, vertex A (highest priority last).
-    bary = jnp.where((d3 >= 0) & (d4 <= d3), jnp.stack([zero, one, zero]), bary)
-    bary = jnp.where((d1 <= 0) & (d2 <= 0), jnp.stack([one, zero, zero]), bary)
+    zero = jnp.zeros((), tri.dtype)
+    t_ab, t_bc, t_ca = _segment(p, a, b), _segment(p, b, c), _segment(p, c, a)
+    barys = jnp.stack(
+        [
+            jnp.stack([1.0 - t_ab, t_ab, zero]),
+            jnp.stack([zero, 1.0 - t_bc, t_bc]),
+            jnp.stack([t_ca, zero, 1.0 - t_ca]),
+        ]
+    )
+    inner = plane_barycentric(p, tri)
+    n = jnp.cross(b - a, c - a)
+    scale = jnp.maximum((b - a) @ (b - a), (c - a) @ (c - a))
+    flat = n @ n <= 1e-24 * scale * scale
+    inside = jnp.all(inner >= 0.0) & ~flat
+    points = barys @ tri
+    d2 = jnp.sum((points - p) ** 2, axis=-1)
+    k = jnp.argmin(d2)
+    bary = jnp.where(inside, inner, barys[k])
     return bary @ tri, bary
 
 

@@ -61,8 +61,9 @@ def test_closest_point_every_region():
         (1.0, 1.0, 0.7): (0.5, 0.5, 0.0),  # edge bc
         (0.2, 0.3, -0.4): (0.2, 0.3, 0.0),  # interior
     }
+    cpt = jax.jit(closest_point_triangle)
     for p, want in cases.items():
-        got, _ = closest_point_triangle(jnp.array(p), tri)
+        got, _ = cpt(jnp.array(p), tri)
         np.testing.assert_allclose(np.asarray(got), want, atol=1e-14)
 
 
@@ -77,7 +78,7 @@ def test_closest_point_every_region():
 def test_degenerate_triangles_finite_values_and_gradients(tri):
     tri = jnp.asarray(tri)
     p = jnp.array([0.3, 0.4, 0.5])
-    cp, bary = closest_point_triangle(p, tri)
+    cp, bary = jax.jit(closest_point_triangle)(p, tri)
     assert np.all(np.isfinite(np.asarray(cp))) and np.all(np.isfinite(np.asarray(bary)))
     # The answer is still a point of the (degenerate) triangle at the right distance.
     seg = np.asarray(tri)
@@ -85,19 +86,20 @@ def test_degenerate_triangles_finite_values_and_gradients(tri):
     dense = np.concatenate([seg[0] + ts * (seg[1] - seg[0]), seg[0] + ts * (seg[2] - seg[0])])
     best = np.linalg.norm(dense - np.asarray(p), axis=1).min()
     assert np.linalg.norm(np.asarray(cp - p)) <= best + 1e-3
-    g = jax.grad(lambda q: jnp.sum(closest_point_triangle(q, tri)[0] ** 2))(p)
-    gt = jax.grad(lambda t: jnp.sum(closest_point_triangle(p, t)[0] ** 2))(tri)
+    g = jax.jit(jax.grad(lambda q: jnp.sum(closest_point_triangle(q, tri)[0] ** 2)))(p)
+    gt = jax.jit(jax.grad(lambda t: jnp.sum(closest_point_triangle(p, t)[0] ** 2)))(tri)
     assert np.all(np.isfinite(np.asarray(g))) and np.all(np.isfinite(np.asarray(gt)))
-    b = plane_barycentric(p, tri)
+    b = jax.jit(plane_barycentric)(p, tri)
     assert np.all(np.isfinite(np.asarray(b)))
-    gb = jax.grad(lambda q: jnp.sum(plane_barycentric(q, tri) ** 2))(p)
+    gb = jax.jit(jax.grad(lambda q: jnp.sum(plane_barycentric(q, tri) ** 2)))(p)
     assert np.all(np.isfinite(np.asarray(gb)))
 
 
 def test_gradient_finite_on_region_boundaries():
     tri = jnp.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1, 0]])
+    grad = jax.jit(jax.grad(lambda q: jnp.sum(closest_point_triangle(q, tri)[0])))
     for p in ([0.0, 0.0, 0.0], [1.0, 0.0, 0.3], [0.5, 0.5, 0.0], [0.5, 0.0, 1.0]):
-        g = jax.grad(lambda q: jnp.sum(closest_point_triangle(q, tri)[0]))(jnp.asarray(p))
+        g = grad(jnp.asarray(p))
         assert np.all(np.isfinite(np.asarray(g)))
 
 
@@ -130,9 +132,12 @@ def test_project_vmap_matches_loop(banana):
     rng = np.random.default_rng(2)
     faces = rng.integers(0, len(mesh.faces), size=6)
     query = mesh.triangles[faces].mean(axis=1) + 1e-4 * rng.normal(size=(6, 3))
-    batched = jax.vmap(project, in_axes=(0, 0, None))(jnp.asarray(query), jnp.asarray(faces), surf)
+    batched = jax.jit(jax.vmap(project, in_axes=(0, 0, None)))(
+        jnp.asarray(query), jnp.asarray(faces), surf
+    )
+    single = jax.jit(project)
     for k in range(6):
-        one = project(jnp.asarray(query[k]), jnp.asarray(faces[k]), surf)
+        one = single(jnp.asarray(query[k]), jnp.asarray(faces[k]), surf)
         np.testing.assert_allclose(np.asarray(one.point), np.asarray(batched.point[k]), atol=0)
         assert int(one.face) == int(batched.face[k])
 
@@ -144,7 +149,7 @@ def test_interpolated_normals_on_sphere_are_radial_and_continuous():
     faces = rng.integers(0, len(tm.faces), size=50)
     w = rng.dirichlet(np.ones(3), size=50)
     pts = np.einsum("kj,kjd->kd", w, tm.triangles[faces])
-    nrm = jax.vmap(interpolated_normal, in_axes=(0, 0, None))(
+    nrm = jax.jit(jax.vmap(interpolated_normal, in_axes=(0, 0, None)))(
         jnp.asarray(pts), jnp.asarray(faces), surf
     )
     nrm = np.asarray(nrm)
@@ -155,11 +160,12 @@ def test_interpolated_normals_on_sphere_are_radial_and_continuous():
     edge = tm.face_adjacency_edges[0]
     f0, f1 = tm.face_adjacency[0]
     mid = jnp.asarray(tm.vertices[edge].mean(axis=0))
-    n0 = interpolated_normal(mid, jnp.asarray(f0), surf)
-    n1 = interpolated_normal(mid, jnp.asarray(f1), surf)
+    normal = jax.jit(interpolated_normal)
+    n0 = normal(mid, jnp.asarray(f0), surf)
+    n1 = normal(mid, jnp.asarray(f1), surf)
     np.testing.assert_allclose(np.asarray(n0), np.asarray(n1), atol=1e-12)
     # The normal's gradient with respect to the point exists and is finite.
-    jac = jax.jacfwd(interpolated_normal)(jnp.asarray(pts[0]), jnp.asarray(faces[0]), surf)
+    jac = jax.jit(jax.jacfwd(interpolated_normal))(jnp.asarray(pts[0]), jnp.asarray(faces[0]), surf)
     assert np.all(np.isfinite(np.asarray(jac))) and np.abs(np.asarray(jac)).max() > 0
 
 
