@@ -86,7 +86,9 @@ def _as_float_array(name: str, x: ArrayLike) -> jax.Array:
         raise TypeError(f"{name} must be real floating point, got dtype {dtype}")
     if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
         raise TypeError(f"{name} must be real floating point, got dtype {dtype}")
-    return jnp.asarray(x, dtype=jnp.result_type(float) if jnp.issubdtype(dtype, jnp.integer) else dtype)
+    return jnp.asarray(
+        x, dtype=jnp.result_type(float) if jnp.issubdtype(dtype, jnp.integer) else dtype
+    )
 
 
 def _check_finite(name: str, x: ArrayLike) -> None:

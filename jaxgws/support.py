@@ -21,7 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxgws.grasp import Grasp
+from jaxgws.grasp import Grasp, tangent_frame
 
 
 def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
@@ -47,6 +47,30 @@ def contact_parts(u: jax.Array, grasp: Grasp) -> tuple[jax.Array, jax.Array, jax
     vt = v - vn[:, None] * grasp.normals
     twist = grasp.torsion * grasp.torque_scale * (grasp.normals @ u[3:])
     return vn, vt, twist
+
+
+def contact_matrices(grasp: Grasp, *, soft: bool = False) -> tuple[jax.Array, jax.Array]:
+    """The linear maps behind the contact values: ``a_i(u) = c_i . u + ||B_i u||``.
+
+    ``c_i = (n_i, lam r_i x n_i)`` is the wrench of a unit normal force; the rows of ``B_i`` are the
+    wrenches of the tangential forces ``mu t_1``, ``mu t_2`` (and, for soft fingers, of the torsional
+    moment ``gamma n_i``). Returns ``c``: ``(n, 6)`` and ``B``: ``(n, m, 6)`` with ``m = 2`` (hard) or
+    ``3`` (soft). Built once per grasp, so that the solver's inner loop is two small matmuls.
+    """
+    arms = lever_arms(grasp)
+    normals = grasp.normals
+    t1, t2 = jax.vmap(tangent_frame)(normals)
+    c = jnp.concatenate([normals, jnp.cross(arms, normals)], axis=-1)
+    rows = [grasp.mu * jnp.concatenate([t, jnp.cross(arms, t)], axis=-1) for t in (t1, t2)]
+    if soft:
+        zeros = jnp.zeros_like(normals)
+        rows.append(grasp.torsion * grasp.torque_scale * jnp.concatenate([zeros, normals], axis=-1))
+    return c, jnp.stack(rows, axis=1)
+
+
+def matrix_values(u: jax.Array, c: jax.Array, B: jax.Array) -> jax.Array:
+    """``(n,)`` contact values ``c_i . u + ||B_i u||`` from :func:`contact_matrices`."""
+    return c @ u + safe_norm(jnp.einsum("nmk,k->nm", B, u))
 
 
 def contact_values(u: jax.Array, grasp: Grasp) -> jax.Array:
@@ -79,7 +103,9 @@ def support_forces(u: jax.Array, grasp: Grasp, norm: str = "linf") -> tuple[jax.
     vn, vt, twist = contact_parts(u, grasp)
     tangential = jnp.concatenate([grasp.mu * vt, twist[:, None]], axis=-1)
     size = safe_norm(tangential)
-    direction = jnp.where(size[:, None] > 0, tangential / jnp.where(size > 0, size, 1.0)[:, None], 0.0)
+    direction = jnp.where(
+        size[:, None] > 0, tangential / jnp.where(size > 0, size, 1.0)[:, None], 0.0
+    )
     a = vn + size
     if norm == "linf":
         active = a > 0

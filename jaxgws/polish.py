@@ -1,0 +1,131 @@
+"""Active-set polish: land exactly on the kinked minimiser of the support function.
+
+At a minimiser ``u*`` of ``h`` on the unit sphere, ``Q u* = g`` for a subgradient ``g`` of ``h`` at
+``u*`` (the nearest boundary point of the wrench space is ``Q u*``). Each contact contributes a piece
+of ``g`` fixed by its *state*:
+
+======== ======================== =============================== ==========================
+state    condition at u*           its part of g                   unknowns / equations
+======== ======================== =============================== ==========================
+active   a_i > 0, B_i u != 0      c_i + B_i^T B_i u / ||B_i u||    none
+inactive a_i < 0                  0                               none
+hinge    a_i = 0 (L-inf)           s_i (c_i + B_i^T B_i u/||.||)   s_i in [0, 1] / a_i = 0
+disk     B_i u = 0                 c_i + B_i^T p_i                 p_i, ||p_i|| <= 1 / B_i u = 0
+======== ======================== =============================== ==========================
+
+For L1 the subgradient is a convex combination over the contacts tied at the maximum
+(``a_i = Q``) with weights ``l_i >= 0``. Given the states read off an approximate minimiser, these
+conditions with ``||u|| = 1`` form a square nonlinear system in ``(u, Q, multipliers)``; a damped
+Newton iteration solves it to machine precision. The caller keeps the result only if the exact support
+value at the new direction is lower, so a wrong guess of the states costs time, never accuracy.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxgws.support import combine, matrix_values, safe_norm
+
+_DAMPING = (1.0, 0.5, 0.25, 0.1, 0.03)
+
+
+def _pieces(u: jax.Array, c: jax.Array, B: jax.Array):
+    bu = jnp.einsum("nmk,k->nm", B, u)
+    t = safe_norm(bu)
+    unit = bu / jnp.where(t > 0, t, 1.0)[:, None]
+    smooth = c + jnp.einsum("nmk,nm->nk", B, unit)
+    return bu, t, c @ u + t, smooth
+
+
+def _states(u: jax.Array, c: jax.Array, B: jax.Array, threshold: float, norm: str):
+    bu, t, a, _ = _pieces(u, c, B)
+    value = combine(a, norm)
+    tol = threshold * value
+    if norm == "linf":
+        disk = (t < tol) & (a > tol)
+        hinge = ~disk & (jnp.abs(a) <= tol)
+        inactive = ~disk & (a < -tol)
+    else:
+        tied = a >= value - tol
+        disk = tied & (t < tol)
+        hinge = tied & ~disk  # "tied, smooth" for L1
+        inactive = ~tied
+    return disk, hinge, inactive
+
+
+def _residual(z, c, B, states, norm):
+    disk, hinge, inactive = states
+    n, m, _ = B.shape
+    u, q = z[:6], z[6]
+    bu, t, a, smooth = _pieces(u, c, B)
+    if norm == "linf":
+        p = z[7:].reshape(n, m)
+        s = p[:, 0]
+        g = jnp.where(
+            disk[:, None],
+            c + jnp.einsum("nmk,nm->nk", B, p),
+            jnp.where(
+                hinge[:, None], s[:, None] * smooth, jnp.where(inactive[:, None], 0.0, smooth)
+            ),
+        )
+        hinge_eq = jnp.concatenate([a[:, None], p[:, 1:]], axis=1)
+        local = jnp.where(disk[:, None], bu, jnp.where(hinge[:, None], hinge_eq, p))
+    else:
+        p = z[7:].reshape(n, m + 1)
+        weight, tangent = p[:, 0], p[:, 1:]
+        g = jnp.where(
+            disk[:, None],
+            weight[:, None] * c + jnp.einsum("nmk,nm->nk", B, tangent),
+            jnp.where(hinge[:, None], weight[:, None] * smooth, 0.0),
+        )
+        tied_eq = jnp.concatenate([(a - q)[:, None], tangent], axis=1)
+        disk_eq = jnp.concatenate([(c @ u - q)[:, None], bu], axis=1)
+        local = jnp.where(disk[:, None], disk_eq, jnp.where(hinge[:, None], tied_eq, p))
+    stationary = q * u - jnp.sum(g, axis=0)
+    return jnp.concatenate([stationary, (u @ u - 1.0)[None], local.reshape(-1)])
+
+
+def polish(
+    u0: jax.Array,
+    c: jax.Array,
+    B: jax.Array,
+    norm: str,
+    threshold: float,
+    iterations: int = 10,
+) -> jax.Array:
+    """Newton-solve the optimality system for the contact states read off ``u0`` ``(6,)``.
+
+    ``threshold``: relative tolerance that decides the states (e.g. ``|a_i| <= threshold * h`` is a
+    hinge). Returns the unit direction ``(6,)`` found (possibly no better than ``u0``).
+    """
+    n, m, _ = B.shape
+    per_contact = m if norm == "linf" else m + 1
+    u0 = u0 / jnp.linalg.norm(u0)
+    states = _states(u0, c, B, threshold, norm)
+
+    def residual(z: jax.Array) -> jax.Array:
+        return _residual(z, c, B, states, norm)
+
+    value = combine(matrix_values(u0, c, B), norm)
+    z = jnp.concatenate([u0, value[None], jnp.zeros(n * per_contact, u0.dtype)])
+    # The system is linear in (Q, multipliers) for a fixed u: start from their least-squares values.
+    jac = jax.jacfwd(residual)(z)
+    z = z.at[6:].add(-jnp.linalg.lstsq(jac[:, 6:], residual(z))[0])
+    damping = jnp.asarray(_DAMPING, u0.dtype)
+
+    def step(z: jax.Array, _) -> tuple[jax.Array, None]:
+        r = residual(z)
+        dz = jnp.linalg.solve(jax.jacfwd(residual)(z), r)
+        dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
+        # Keep each step local: the states are only valid near u0.
+        dz = dz * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dz[:6]), 1e-300))
+        trial = z[None] - damping[:, None] * dz[None]
+        size = jax.vmap(lambda x: jnp.linalg.norm(residual(x)))(trial)
+        best = jnp.argmin(size)
+        return jnp.where(size[best] < jnp.linalg.norm(r), trial[best], z), None
+
+    z, _ = jax.lax.scan(step, z, None, length=iterations)
+    u = z[:6]
+    ok = jnp.all(jnp.isfinite(u)) & (jnp.linalg.norm(u) > 0)
+    return jnp.where(ok, u / jnp.where(ok, jnp.linalg.norm(u), 1.0), u0)

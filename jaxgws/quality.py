@@ -1,0 +1,255 @@
+"""Exact Ferrari–Canny quality ``Q = min over ||u|| = 1 of h(u)``, batched and differentiable.
+
+The solver, for one grasp (vmapped over the batch):
+
+1. *Seeds* (:mod:`jaxgws.starts`): screws about every contact and about every pair of contacts,
+   plus random directions, ranked by the exact support value.
+2. *Descent* (:mod:`jaxgws.descent`): preconditioned, smoothed Newton with continuation from the
+   best seeds in parallel.
+3. *Polish* (:mod:`jaxgws.polish`): an active-set Newton solve of the optimality system that lands
+   on the kinked minimiser exactly.
+
+Every candidate direction met on the way is scored with the exact support function and the lowest
+wins, so the returned ``q = h(u)`` is always an upper bound on the true Q, attained to rounding when
+the minimiser was found. By Danskin's theorem the gradient of Q with respect to the grasp is the
+gradient of ``h(u*)`` with ``u*`` held fixed: the solve runs under ``stop_gradient`` and the final
+value is re-evaluated differentiably, so ``jax.grad`` needs no differentiation through iterations.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxgws import starts
+from jaxgws.descent import DescentOptions, descend, exact_value
+from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
+from jaxgws.polish import polish
+from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values
+
+METHODS = ("exact", "cbf", "qhull")
+
+
+class SolverOptions(NamedTuple):
+    """Static options of the exact solver (hashable: changing them recompiles).
+
+    Attributes:
+      random_directions: random seeds scored per grasp.
+      screw_axes: axes per contact for the contact-screw seeds.
+      screw_starts: descent starts taken per contact from its best screws.
+      random_starts: descent starts taken from the best random seeds.
+      descent: options of the smoothed Newton descent.
+      polish_candidates: best descent results that are polished.
+      polish_thresholds: state-detection tolerances tried for each polished candidate.
+      force_closure_tol: Q at or below this (in units of unit normal force) is reported as 0.
+    """
+
+    random_directions: int = 256
+    screw_axes: int = 256
+    screw_starts: int = 4
+    random_starts: int = 4
+    descent: DescentOptions = DescentOptions()
+    polish_candidates: int = 4
+    polish_thresholds: tuple[float, ...] = (0.3, 0.1, 0.03, 0.01)
+    force_closure_tol: float = 1e-12
+
+
+class QualityResult(NamedTuple):
+    """Ferrari–Canny quality of a batch of grasps with batch shape ``B``.
+
+    Attributes:
+      q: ``B`` quality Q (0 when not force closure).
+      direction: ``B + (6,)`` unit direction ``u*`` with ``h(u*) = Q``: the normal of the wrench-space
+        facet nearest to the origin (all zeros for methods that do not provide one).
+      force_closure: ``B`` whether the grasp is force closure (``Q > 0``).
+    """
+
+    q: jax.Array
+    direction: jax.Array
+    force_closure: jax.Array
+
+
+def _precondition(arms: jax.Array) -> jax.Array:
+    """``(6,)`` scale ``s`` with ``u = s * y``: torque coordinates scaled by the rms lever arm."""
+    length = jnp.sqrt(jnp.mean(jnp.sum(arms**2, axis=-1)))
+    length = jnp.where(length > 0, length, 1.0)
+    return jnp.concatenate([jnp.ones(3, arms.dtype), jnp.full(3, 1.0 / length, arms.dtype)])
+
+
+def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: str, k: int) -> jax.Array:
+    """The ``k`` directions ``(k, 6)`` of ``directions`` ``(m, 6)`` with the lowest exact value."""
+    values = jax.vmap(lambda u: exact_value(u, c, B, norm))(directions)
+    k = min(k, directions.shape[0])
+    return directions[jax.lax.top_k(-values, k)[1]]
+
+
+def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
+    """The minimising unit direction ``(6,)`` for ONE grasp (``contacts``: ``(n, 3)``)."""
+    c, B = contact_matrices(grasp, soft=soft)
+    arms = lever_arms(grasp)
+    dtype = c.dtype
+    unit = lambda x: x / jnp.linalg.norm(x, axis=-1, keepdims=True)  # noqa: E731
+
+    randoms = starts.random_directions(options.random_directions, dtype)
+    screws = starts.contact_screws(arms, options.screw_axes)
+    pairs = unit(starts.pair_axes(arms))
+    seeds = jnp.concatenate(
+        [
+            pairs,
+            unit(
+                jax.vmap(lambda s: _best(unit(s), c, B, norm, options.screw_starts))(screws)
+            ).reshape(-1, 6),
+            _best(randoms, c, B, norm, options.random_starts),
+        ]
+    )
+
+    scale = _precondition(arms)
+    y0 = unit(seeds / scale)
+    y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
+    found = jnp.concatenate([seeds, unit(scale * y)])
+
+    polish_from = _best(found, c, B, norm, options.polish_candidates)
+    polished = jnp.stack(
+        [
+            jax.vmap(lambda u: polish(u, c, B, norm, threshold))(polish_from)
+            for threshold in options.polish_thresholds
+        ]
+    ).reshape(-1, 6)
+    candidates = jnp.concatenate([found, polished])
+    return _best(candidates, c, B, norm, 1)[0]
+
+
+def _quality_one(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+    u = jax.lax.stop_gradient(solve_direction(grasp, norm, soft, options))
+    c, B = contact_matrices(grasp, soft=soft)
+    # Danskin: differentiate h at the fixed minimiser.
+    q = combine(matrix_values(u, c, B), norm)
+    closure = q > options.force_closure_tol
+    return jnp.where(closure, q, 0.0), u, closure
+
+
+@functools.partial(jax.jit, static_argnames=("norm", "soft", "options"))
+def _quality_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+    return jax.vmap(lambda g: _quality_one(g, norm, soft, options))(grasp)
+
+
+def quality(
+    contacts: ArrayLike,
+    normals: ArrayLike,
+    com: ArrayLike,
+    *,
+    mu: ArrayLike,
+    norm: str = "linf",
+    torque_scale: ArrayLike = 1.0,
+    contact_model: str = "hard",
+    torsion: ArrayLike = 0.0,
+    method: str = "exact",
+    options: SolverOptions | None = None,
+) -> QualityResult:
+    """Ferrari–Canny quality with its minimising direction, for any batch shape ``B``.
+
+    Args:
+      contacts: ``B + (n, 3)`` contact points (m), ``n >= 2``.
+      normals: ``B + (n, 3)`` inward surface normals (normalised here).
+      com: ``(3,)`` or ``B + (3,)`` centre of mass.
+      mu: friction coefficient, scalar or ``B``.
+      norm: ``"linf"`` (each normal force <= 1: Minkowski sum) or ``"l1"`` (sum of normal forces
+        <= 1: hull of the union).
+      torque_scale: lam in ``w = (f, lam (p - com) x f)`` (1/m), scalar or ``B``.
+      contact_model: ``"hard"`` (point contact with friction) or ``"soft"`` (adds torsional friction).
+      torsion: torsional coefficient gamma (m) of soft fingers, ``|tau_n| <= gamma f_n``.
+      method: ``"exact"`` (this library's solver), ``"cbf"`` (the seed paper's continuous boundary
+        formulation, a relaxation kept for reproduction) or ``"qhull"`` (the paper's Qhull-8 baseline,
+        CPU, L-inf/L1 with an 8-sided pyramid).
+      options: solver options for ``method="exact"``.
+
+    Returns:
+      :class:`QualityResult` with fields of batch shape ``B``.
+    """
+    check_option("norm", norm, NORMS)
+    check_option("contact_model", contact_model, CONTACT_MODELS)
+    check_option("method", method, METHODS)
+    soft = contact_model == "soft"
+    if not soft and not isinstance(torsion, jax.core.Tracer) and jnp.any(jnp.asarray(torsion) != 0):
+        raise ValueError("torsion is used by contact_model='soft' only; set contact_model='soft'")
+    grasp = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
+    batch = grasp.batch_shape
+    if method != "exact":
+        q = _baseline(grasp, norm, soft, method)
+        zeros = jnp.zeros(batch + (6,), q.dtype)
+        return QualityResult(q, zeros, q > 0)
+    options = SolverOptions() if options is None else options
+    if not soft:
+        grasp = grasp._replace(torsion=jnp.zeros_like(grasp.torsion))
+    q, u, closure = _quality_flat(grasp.flatten(), norm, soft, options)
+    return QualityResult(q.reshape(batch), u.reshape(batch + (6,)), closure.reshape(batch))
+
+
+def ferrari_canny(
+    contacts: ArrayLike,
+    normals: ArrayLike,
+    com: ArrayLike,
+    *,
+    mu: ArrayLike,
+    norm: str = "linf",
+    torque_scale: ArrayLike = 1.0,
+    contact_model: str = "hard",
+    torsion: ArrayLike = 0.0,
+    method: str = "exact",
+    options: SolverOptions | None = None,
+) -> jax.Array:
+    """Ferrari–Canny Q with the batch shape ``B`` of the input; see :func:`quality`.
+
+    Differentiable (``jax.grad``/``jacrev``, under ``jit`` and ``vmap``) with respect to
+    ``contacts``, ``normals``, ``com`` and ``mu`` for ``method="exact"``.
+    """
+    return quality(
+        contacts,
+        normals,
+        com,
+        mu=mu,
+        norm=norm,
+        torque_scale=torque_scale,
+        contact_model=contact_model,
+        torsion=torsion,
+        method=method,
+        options=options,
+    ).q
+
+
+def _baseline(grasp: Grasp, norm: str, soft: bool, method: str) -> jax.Array:
+    """The seed paper's reproduction paths (not differentiable here, never the default)."""
+    if soft:
+        raise ValueError(f"method={method!r} supports contact_model='hard' only")
+    if method == "cbf":
+        from jaxgws.cbf import q_distance
+
+        if norm != "linf":
+            raise ValueError(
+                "method='cbf' is defined for norm='linf' only (the seed paper's metric)"
+            )
+        return jnp.asarray(
+            q_distance(
+                grasp.contacts,
+                grasp.normals,
+                grasp.com,
+                mu=grasp.mu,
+                torque_scale=grasp.torque_scale,
+            ).q
+        )
+    from jaxgws.reference import qhull_q
+
+    return jnp.asarray(
+        qhull_q(
+            grasp.contacts,
+            grasp.normals,
+            grasp.com,
+            mu=grasp.mu,
+            m=8,
+            norm=norm,
+            torque_scale=grasp.torque_scale,
+        )
+    )
