@@ -112,6 +112,12 @@ def _setup_jax(args: argparse.Namespace) -> None:
 
     # Q's accuracy targets are stated for float64; --float32 trades them for speed on accelerators.
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
+    # Compiling the exact solver takes seconds; a persistent cache makes later runs start at once.
+    # JAXGWS_CACHE_DIR="" turns it off; JAX's own JAX_COMPILATION_CACHE_DIR wins when set.
+    default = os.path.join(os.path.expanduser("~"), ".cache", "jaxgws", "xla")
+    cache = os.environ.get("JAXGWS_CACHE_DIR", default)
+    if cache and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", cache)
 
 
 # --------------------------------------------------------------------------- grasp files
@@ -396,11 +402,18 @@ def make_scorer(method: str, norm: str, torque_scale: float) -> Callable[..., tu
     (their force-closure flag is ``q > 0``).
     """
     if method == "exact":
+        import jax.numpy as jnp
+
         from jaxgws import quality as quality_mod
         from jaxgws.sharding import sharded
 
         def kernel(c, n, com, mu):
-            r = quality_mod.quality(c, n, com, mu=mu, norm=norm, torque_scale=torque_scale)
+            # Hard fingers: torsion is zero; passing it traced keeps quality's concrete-value
+            # checks off under this jit.
+            torsion = jnp.zeros_like(mu)
+            r = quality_mod.quality(
+                c, n, com, mu=mu, norm=norm, torque_scale=torque_scale, torsion=torsion
+            )
             return r.q, r.force_closure
 
         return sharded(kernel)
