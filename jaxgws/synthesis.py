@@ -31,10 +31,12 @@ import numpy as np
 import optax
 
 from jaxgws.grasp import NORMS, Grasp, check_option
+from jaxgws.quality import SolverOptions, ferrari_canny, solve_direction
 from jaxgws.surface import SurfaceArrays, face_normal, interpolated_normal, project, surface_arrays
 from jaxgws.surrogate import (
     TrackState,
     descend,
+    from_direction,
     init_track,
     random_starts,
     surrogate_value,
@@ -87,6 +89,7 @@ class _Config(NamedTuple):
     reseed_every: int
     reseed_starts: int
     reseed_iters: int
+    exact_every: int
 
 
 class _Params(NamedTuple):
@@ -229,7 +232,31 @@ def _reseed_one(tstate: TrackState, contacts, faces, key, surf, prm, cfg) -> Tra
     return TrackState(z[keep], m, v, eta, tstate.count)
 
 
+def _inject_exact(tstate: TrackState, contacts, faces, surf, prm, cfg) -> TrackState:
+    """Replace the worst tracked direction by the exact solver's minimiser (one grasp)."""
+    normals = _normals_of(contacts, faces, surf, cfg.normals)
+    g = jax.tree_util.tree_map(jax.lax.stop_gradient, _grasp(contacts, normals, prm))
+    options = SolverOptions(
+        random_directions=64, screw_axes=64, screw_starts=2, random_starts=2, polish_candidates=2
+    )
+    u = solve_direction(g, cfg.norm, False, options)
+    tau = torque_weight(g)
+    values = jax.vmap(lambda z: surrogate_value(to_direction(z, tau), g, cfg.norm))(tstate.z)
+    worst = jnp.argmax(values)
+    z = tstate.z.at[worst].set(from_direction(u, tau))
+    m = tstate.m.at[worst].set(0.0)
+    v = tstate.v.at[worst].set(0.0)
+    eta = tstate.eta.at[worst].set(1e-3)
+    return TrackState(z, m, v, eta, tstate.count)
+
+
 def _make_step(optimizer: optax.GradientTransformation, surf, prm, cfg):
+    def exact(state: _State) -> _State:
+        tstate = jax.vmap(_inject_exact, in_axes=(0, 0, 0, None, None, None))(
+            state.track, state.contacts, state.faces, surf, prm, cfg
+        )
+        return state._replace(track=tstate)
+
     def reseed(state: _State) -> _State:
         keys = jax.random.split(jax.random.fold_in(state.key, state.step), state.contacts.shape[0])
         tstate = jax.vmap(_reseed_one, in_axes=(0, 0, 0, 0, None, None, None))(
@@ -239,6 +266,10 @@ def _make_step(optimizer: optax.GradientTransformation, surf, prm, cfg):
 
     def step(state: _State, _: None) -> tuple[_State, jax.Array]:
         state = jax.lax.cond(state.step % cfg.reseed_every == 0, reseed, lambda s: s, state)
+        if cfg.exact_every > 0:
+            state = jax.lax.cond(
+                state.step % cfg.exact_every == cfg.exact_every - 1, exact, lambda s: s, state
+            )
         tstate, value, loss_grad, normals = jax.vmap(
             _grasp_step, in_axes=(0, 0, 0, None, None, None)
         )(state.contacts, state.faces, state.track, surf, prm, cfg)
@@ -302,24 +333,6 @@ def _initial_contacts(mesh, n_contacts, batch, seed, kind, a, b):
     return pts[pick].reshape(batch, n_contacts, 3), fs[pick].reshape(batch, n_contacts)
 
 
-def _exact_q(contacts, normals, com, *, mu, norm, torque_scale):
-    """Exact Q with the library solver; falls back to the surrogate descent if it is missing."""
-    try:
-        from jaxgws.quality import ferrari_canny
-    except ImportError:
-        ferrari_canny = None
-    if ferrari_canny is not None:
-        return np.asarray(
-            ferrari_canny(contacts, normals, com, mu=mu, norm=norm, torque_scale=torque_scale)
-        )
-    from jaxgws.surrogate import signed_quality
-
-    res = signed_quality(
-        contacts, normals, com, mu=mu, norm=norm, torque_scale=torque_scale, starts=64
-    )
-    return np.maximum(np.asarray(res.value), 0.0)
-
-
 @functools.lru_cache(maxsize=32)
 def default_optimizer(length: float, steps: int, lr: float | None = None):
     """Adam on contact positions, cosine-decayed to 5% over ``steps``.
@@ -352,6 +365,7 @@ def optimize(
     inner_iters: int = 4,
     reseed_every: int = 5,
     reseed_starts: int = 16,
+    exact_every: int = 10,
     init: tuple[Any, Any] | None = None,
     chunk: int = 25,
     callback: Callable[[int, np.ndarray], None] | None = None,
@@ -380,6 +394,10 @@ def optimize(
       reseed_every, reseed_starts: every ``reseed_every`` steps, ``reseed_starts`` fresh random
         directions per grasp are descended (40 steps) and the best of old and new are kept, so the
         optimiser cannot exploit a minimiser that the tracked directions lost.
+      exact_every: every ``exact_every`` steps the exact solver's minimiser
+        (``jaxgws.quality.solve_direction``, light options) replaces the worst tracked direction;
+        0 turns this off. Near the boundary of force closure the minimum is so sharp that descent
+        alone reports small positive values for grasps that are not force closure.
       init: optional starting ``(contacts (batch, n, 3), faces (batch, n))`` on the surface.
       chunk: steps per jitted ``lax.scan`` call; ``callback(done, values)`` runs after each chunk
         (progress bars) with the ``(batch,)`` surrogate values of the last step.
@@ -404,6 +422,7 @@ def optimize(
         ("chunk", chunk, 1),
         ("reseed_every", reseed_every, 1),
         ("reseed_starts", reseed_starts, 1),
+        ("exact_every", exact_every, 0),
     ):
         if int(val) != val or val < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {val!r}")
@@ -459,6 +478,7 @@ def optimize(
         reseed_every=int(reseed_every),
         reseed_starts=int(reseed_starts),
         reseed_iters=40,
+        exact_every=int(exact_every),
     )
     if optimizer is None:
         optimizer = default_optimizer(float(mesh.length), steps, None if lr is None else float(lr))
@@ -493,7 +513,11 @@ def optimize(
     c_np = np.asarray(contacts, dtype=np.float64)
     n_np = np.asarray(final_normals, dtype=np.float64)
     if exact:
-        q = _exact_q(c_np, n_np, np.asarray(mesh.com), mu=mu, norm=norm, torque_scale=torque_scale)
+        q = np.asarray(
+            ferrari_canny(
+                c_np, n_np, np.asarray(mesh.com), mu=mu, norm=norm, torque_scale=torque_scale
+            )
+        )
     else:
         q = np.maximum(surrogate, 0.0)
     feasible = np.ones(batch, dtype=bool)
