@@ -211,8 +211,12 @@ def _torque_weight(c: _Contacts, lam: float) -> float:
     return 1.0 / size if size > 1e-12 else 1.0
 
 
-_CFG = {"k0": 24, "per": 8, "opts": "Qx", "eps": 1e-9, "dup": 1e-9}
-STATS = {"rebuild": 0, "fail": 0}
+# Refinement settings (measured on the YCB sets; more points per step makes each Qhull update
+# dearer than the steps it saves).
+_N_START = 24  # random initial directions, besides the 12 axis directions
+_PER_STEP = 8  # nearest facets whose support points are added per step
+_STALL = 6  # steps without progress before giving up on a tighter bracket
+_ZERO = 1e-12  # Q below this times the wrench-space radius is roundoff: reported as 0
 
 
 class _InnerHull:
@@ -222,8 +226,8 @@ class _InnerHull:
     to the force scale) and shrunk toward the origin by random factors in ``[1 - eps, 1]``.
     Shrinking keeps every point inside ``W`` (``0`` is in ``W``, ``W`` is convex), so the hull stays
     an inner polytope, and it breaks the exact coplanarity of support points on ``W``'s flat faces
-    (disks, generator segments), which makes 6-D Qhull fail. The lower bound loses at most a
-    relative ``eps``.
+    (disks, generator segments), on which incremental 6-D Qhull fails. The lower bound loses at
+    most a relative ``eps``.
     """
 
     def __init__(self, points: np.ndarray, scale: np.ndarray, eps: float, rng) -> None:
@@ -236,16 +240,14 @@ class _InnerHull:
         return p * (1.0 - eps * self.rng.random((p.shape[0], 1))) * self.scale
 
     def _rebuild(self) -> None:
-        for attempt in range(4):
+        for attempt in range(4):  # fresh random shrink, larger each time
             try:
-                eps = self.eps * 10.0**attempt
                 self.hull = ConvexHull(
-                    self._shrunk(self.points, eps), incremental=True, qhull_options=_CFG["opts"]
+                    self._shrunk(self.points, self.eps * 10.0**attempt), incremental=True
                 )
                 return
             except QhullError:
-                STATS["rebuild"] += 1
-        STATS["fail"] += 1
+                continue
         self.hull = None
 
     def add(self, p: np.ndarray) -> None:
@@ -253,7 +255,6 @@ class _InnerHull:
         try:
             self.hull.add_points(self._shrunk(p, self.eps))
         except QhullError:
-            STATS["rebuild"] += 1
             self._rebuild()
 
     def facets(self) -> tuple[np.ndarray, np.ndarray]:
@@ -263,55 +264,65 @@ class _InnerHull:
         length = np.linalg.norm(nw, axis=1)
         return nw / length[:, None], -eq[:, 6] / length
 
+    def novel(self, p: np.ndarray, tiny: float) -> np.ndarray:
+        """``(k,)`` mask of points farther than ``tiny`` (scaled) from the stored ones and each other.
+
+        Near-duplicates add nothing and make Qhull fail (duplicate ridges).
+        """
+        y, old = p * self.scale, self.points * self.scale
+        far = np.min(np.linalg.norm(y[:, None] - old[None], axis=-1), axis=1) > tiny
+        pair = np.linalg.norm(y[:, None] - y[None], axis=-1) <= tiny
+        return far & ~np.any(np.triu(pair, 1), axis=0)
+
 
 def _solve(c: _Contacts, lam: float, tol: float, max_iter: int, seed: int) -> CertifiedSolution:
     rng = np.random.default_rng(seed)
     weight = _torque_weight(c, lam)
     scale = np.array([1.0, 1.0, 1.0, weight, weight, weight])
-    dirs = _initial_directions(rng, _CFG["k0"], 1.0 / weight)
+    dirs = _initial_directions(rng, _N_START, 1.0 / weight)
     hval, pts = _support(dirs, c)
     best = int(np.argmin(hval))
     upper, u_best = float(hval[best]), dirs[best]
     zero = CertifiedSolution(0.0, 0.0, u_best, 0, True)
-    if upper <= 0.0:
+    radius = float(np.max(np.linalg.norm(pts, axis=1)))
+    if upper <= _ZERO * radius:
         return zero
     flat = _flat_direction(pts, scale)
     if flat is not None:
         # W lies in a hyperplane through the origin: no interior, Q = 0.
         return zero._replace(direction=flat)
-    inner = _InnerHull(pts, scale, _CFG["eps"], rng)
-    lower = 0.0
+
+    inner = _InnerHull(pts, scale, float(np.clip(tol / 10.0, 1e-11, 1e-9)), rng)
+    lower, stall = 0.0, 0
     for it in range(1, max_iter + 1):
-        if inner.hull is None:
+        if inner.hull is None:  # Qhull failed for good: keep what is proved
             return CertifiedSolution(lower, upper, u_best, it, False)
         normal, dist = inner.facets()
-        order = np.argsort(dist)[: _CFG["per"]]
+        order = np.argsort(dist)[:_PER_STEP]
         u, dist = normal[order], dist[order]
         hval, new = _support(u, c)
-        if dist[0] <= 0:
-            if hval[0] <= 0.0:
-                return zero._replace(direction=u[0], iterations=it)
-        else:
-            lower = max(lower, float(dist[0]))
+        progress = False
+        if dist[0] <= 0.0 and hval[0] <= 0.0:
+            # The facet normal separates: every contact pushes against u, so Q = 0 exactly.
+            return zero._replace(direction=u[0], iterations=it)
+        if dist[0] > lower:
+            lower, progress = float(dist[0]), True
         j = int(np.argmin(hval))
         if hval[j] < upper:
-            upper, u_best = float(hval[j]), u[j]
-        if upper <= 0.0:
+            upper, u_best, progress = float(hval[j]), u[j], True
+        if upper <= _ZERO * radius:
             return zero._replace(direction=u_best, iterations=it)
-        if lower > 0 and upper - lower <= tol * upper:
+        # Qhull's roundoff can put the lower bound a hair above the (exact) upper one.
+        lower = min(lower, upper)
+        if lower > 0.0 and upper - lower <= tol * upper:
             return CertifiedSolution(lower, upper, u_best, it, True)
-        keep = hval - dist > 1e-14
-        y = new * scale
-        # Near-duplicate points make Qhull fail (dupridges) and add nothing: drop them.
-        old = inner.points * scale
-        dmin = np.min(np.linalg.norm(y[:, None, :] - old[None, :, :], axis=-1), axis=1)
-        keep &= dmin > _CFG["dup"]
-        pair = np.linalg.norm(y[:, None, :] - y[None, :, :], axis=-1)
-        keep &= ~np.any(np.triu(pair <= _CFG["dup"], 1), axis=0)
-        if not np.any(keep):
-            return CertifiedSolution(lower, upper, u_best, it, False)
+        stall = 0 if progress else stall + 1
+        # Only points clearly beyond their facet cut anything off; the rest are roundoff.
+        keep = (hval - dist > _ZERO * radius) & inner.novel(new, _ZERO * radius * weight)
+        if stall >= _STALL or not np.any(keep):
+            break
         inner.add(new[keep])
-    return CertifiedSolution(lower, upper, u_best, max_iter, False)
+    return CertifiedSolution(lower, upper, u_best, it, False)
 
 
 def certified_q(
@@ -384,7 +395,9 @@ def qhull_q(
     flat = [np.asarray(x, dtype=np.float64) for x in g.flatten()]
     out = np.empty(flat[0].shape[0])
     for b in range(out.size):
-        out[b] = _qhull_one(flat[0][b], flat[1][b], flat[2][b], flat[3][b], flat[4][b], int(m), norm)
+        out[b] = _qhull_one(
+            flat[0][b], flat[1][b], flat[2][b], flat[3][b], flat[4][b], int(m), norm
+        )
     return out.reshape(batch)
 
 
