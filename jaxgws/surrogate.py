@@ -35,7 +35,8 @@ is a convex problem and local descent finds it.
 **Gradients** (Danskin / envelope theorem): for a minimiser ``u*``, ``dS/dp = ds(u*; p)/dp`` with
 ``u*`` held fixed. :func:`signed_quality` finds ``u*`` under ``stop_gradient`` with a batched
 multistart descent, then evaluates ``s`` at it, so ``jax.grad`` differentiates only one support
-evaluation. The descent is approximate: ``S`` it reports is an *upper bound* on the true minimum
+evaluation (:func:`envelope_value`: outside force closure the gradient uses the weights of the
+nearest hull point, exact even where several contacts tie). The descent is approximate: ``S`` it reports is an *upper bound* on the true minimum
 (``s`` of an actual unit direction), tight to a few 1e-3 relative on YCB grasps with the defaults.
 Use the exact solver (:mod:`jaxgws.quality`) for final scores.
 """
@@ -73,6 +74,74 @@ def surrogate_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array
     """``s(u) = h(u) + min(0, max_i a_i(u))`` for one grasp and one direction ``u`` ``(6,)``."""
     a = contact_values(u, grasp)
     return combine(a, norm) + jnp.minimum(0.0, jnp.max(a))
+
+
+def _project_simplex(x: jax.Array) -> jax.Array:
+    """Euclidean projection of ``x`` ``(n,)`` onto the probability simplex (sort-based)."""
+    n = x.shape[0]
+    srt = jnp.sort(x)[::-1]
+    css = jnp.cumsum(srt) - 1.0
+    k = jnp.arange(1, n + 1, dtype=x.dtype)
+    cond = srt - css / k > 0
+    rho = jnp.max(jnp.where(cond, jnp.arange(n), 0))
+    theta = css[rho] / (rho + 1.0)
+    return jnp.maximum(x - theta, 0.0)
+
+
+def support_points(u: jax.Array, grasp: Grasp) -> jax.Array:
+    """``(n, 6)`` wrench of each contact's base-disk point that attains ``a_i(u)`` (hard fingers).
+
+    ``f_i = n_i + mu t_i`` with ``t_i`` the unit tangential part of ``v_i`` (the centre ``n_i``
+    where that part vanishes), wrench ``(f_i, lam r_i x f_i)``.
+    """
+    arms = grasp.torque_scale * (grasp.contacts - grasp.com)
+    v = u[:3] + jnp.cross(u[3:], arms)
+    vn = jnp.sum(v * grasp.normals, axis=-1)
+    vt = v - vn[:, None] * grasp.normals
+    sq = jnp.sum(vt * vt, axis=-1, keepdims=True)
+    ok = sq > 0
+    t = jnp.where(ok, vt / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    f = grasp.normals + grasp.mu * t
+    return jnp.concatenate([f, jnp.cross(arms, f)], axis=-1)
+
+
+def hull_weights(points: jax.Array, iters: int = 200) -> jax.Array:
+    """Weights ``(n,)`` on the simplex of the point of ``conv(points)`` nearest the origin.
+
+    ``points``: ``(n, 6)``; accelerated projected gradient (FISTA) on ``|points.T @ w|^2``.
+    """
+    gram = points @ points.T
+    lip = jnp.maximum(jnp.trace(gram), 1e-300)
+    n = points.shape[0]
+    w0 = jnp.full((n,), 1.0 / n, points.dtype)
+
+    def body(carry, _):
+        w, y, t = carry
+        w_new = _project_simplex(y - (gram @ y) / lip)
+        t_new = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * t * t))
+        y = w_new + ((t - 1.0) / t_new) * (w_new - w)
+        return (w_new, y, t_new), None
+
+    (w, _, _), _ = jax.lax.scan(body, (w0, w0, jnp.ones((), points.dtype)), None, length=iters)
+    return w
+
+
+def envelope_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array:
+    """``s(u)`` at a (fixed) minimiser ``u``, with the envelope-theorem gradient w.r.t. the grasp.
+
+    The value is :func:`surrogate_value`. Where ``max_i a_i(u) <= 0`` (outside force closure,
+    ``S = -dist(0, K)``) the gradient is ``sum_i w_i grad a_i(u)`` with ``w`` the weights of the
+    nearest point of the hull of the support points (:func:`hull_weights`): the exact gradient of
+    ``-dist(0, K)`` at its minimiser even when several contacts tie, where the plain gradient of
+    ``max_i a_i`` would pick one of them. Inside force closure it is the gradient of ``h(u)``.
+    """
+    a = contact_values(u, grasp)
+    value = combine(a, norm) + jnp.minimum(0.0, jnp.max(a))
+    pts = jax.lax.stop_gradient(support_points(u, grasp))
+    w = jax.lax.stop_gradient(hull_weights(pts))
+    outside = jax.lax.stop_gradient(jnp.max(a) <= 0)
+    smooth = jnp.where(outside, jnp.sum(w * a), combine(a, norm))
+    return jax.lax.stop_gradient(value) + smooth - jax.lax.stop_gradient(smooth)
 
 
 def _smooth_values(u: jax.Array, grasp: Grasp, width: jax.Array) -> jax.Array:
@@ -319,7 +388,7 @@ def _signed_one(grasp: Grasp, z0: jax.Array, norm: str, iters: int):
     tau = jax.lax.stop_gradient(torque_weight(grasp))
     dirs = to_direction(z, tau)
     best = jax.lax.stop_gradient(dirs[jnp.argmin(values)])
-    value = surrogate_value(best, grasp, norm)
+    value = envelope_value(best, grasp, norm)
     return SignedQuality(value, best, dirs, value > 0)
 
 

@@ -36,6 +36,7 @@ from jaxgws.surface import SurfaceArrays, face_normal, interpolated_normal, proj
 from jaxgws.surrogate import (
     TrackState,
     descend,
+    envelope_value,
     from_direction,
     init_track,
     random_starts,
@@ -160,7 +161,7 @@ def _objective(
 ) -> jax.Array:
     """Surrogate ``s(u)`` of one grasp at a fixed direction ``u``, normals following contacts."""
     normals = _normals_of(contacts, faces, surf, cfg.normals)
-    return surrogate_value(u, _grasp(contacts, normals, prm), cfg.norm)
+    return envelope_value(u, _grasp(contacts, normals, prm), cfg.norm)
 
 
 def _tangent(x: jax.Array, normals: jax.Array) -> jax.Array:

@@ -94,9 +94,7 @@ def test_signed_quality_negative_outside_force_closure(banana):
 
 def test_gradient_is_an_ascent_direction_outside_force_closure(banana):
     # Outside force closure S = -dist(0, K); a step along jax.grad(S) must reduce that distance,
-    # computed independently (NNLS over finely inscribed polygons). The gradient is exact where one
-    # contact attains max_i a_i(u*); where several tie it is one element of the subdifferential
-    # (the tie's multipliers are not solved for), so only ascent is asserted.
+    # computed independently (NNLS over finely inscribed polygons).
     d = banana
     for i in range(2):
         c0, n0 = d["nonfc_contacts"][i], d["nonfc_normals"][i]
@@ -170,3 +168,19 @@ def test_validation():
         signed_quality(c, n, np.zeros(3), mu=0.3, starts=0)
     with pytest.raises(ValueError):
         signed_quality(c, n, np.zeros(3), mu=-1.0)
+
+
+def test_danskin_gradient_matches_finite_differences_outside_force_closure(banana):
+    # Outside force closure S = -dist(0, K): compare with central differences of that distance,
+    # computed independently (NNLS over finely inscribed polygons).
+    d = banana
+    c0, n0 = d["nonfc_contacts"][0], d["nonfc_normals"][0]
+    g = jax.grad(lambda c: signed_quality(c, n0, d["com"], mu=0.3).value)(jnp.asarray(c0))
+    rng = np.random.default_rng(1)
+    for _ in range(2):
+        e = rng.normal(size=c0.shape)
+        e /= np.linalg.norm(e)
+        h = 1e-3
+        dist = [hull_distance(c0 + s * h * e, n0, d["com"], 0.3, 1.0, sides=512) for s in (1, -1)]
+        fd = -(dist[0] - dist[1]) / (2 * h)
+        np.testing.assert_allclose(float(np.sum(np.asarray(g) * e)), fd, rtol=5e-2, atol=1e-3)

@@ -1,0 +1,126 @@
+"""Gradient-based grasp synthesis against optimisation-free sampling at equal compute.
+
+For each object (banana 3 contacts, power drill 4, bleach cleanser 5; mu = 0.3, lam = 1, L-inf):
+
+- **synthesis**: ``jaxgws.synthesis.optimize`` from ``batch`` uniform random starts for ``steps``
+  steps; share of grasps that end force closure, median and best exact Q (re-scored with
+  ``jaxgws.quality.ferrari_canny``), wall time (compilation included, and reported apart).
+- **sampling**: ``batch * steps`` antipodal candidates (``jaxgws.sampling.sample_grasps``), each
+  screened with the signed surrogate (``jaxgws.surrogate.signed_quality``, a cheap multistart
+  descent: an upper bound on Q), the ``batch`` best re-scored exactly; best exact Q among them.
+
+Targets: >= 90% of optimised grasps end force closure, and the median optimised Q exceeds the best
+sampled Q. Run: ``python benchmarks/synthesis.py [--batch 256 --steps 300 --objects ...]``.
+Writes ``benchmarks/results/synthesis.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from jaxgws.mesh import load_mesh  # noqa: E402
+from jaxgws.quality import ferrari_canny  # noqa: E402
+from jaxgws.sampling import sample_grasps  # noqa: E402
+from jaxgws.surrogate import signed_quality  # noqa: E402
+from jaxgws.synthesis import optimize  # noqa: E402
+
+OBJECTS = {"011_banana": 3, "035_power_drill": 4, "021_bleach_cleanser": 5}
+MU = 0.3
+
+
+def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int) -> dict:
+    marks = []
+    start = time.perf_counter()
+    res = optimize(
+        mesh,
+        n,
+        batch=batch,
+        steps=steps,
+        mu=MU,
+        seed=seed,
+        callback=lambda done, v: marks.append((done, time.perf_counter() - start)),
+    )
+    wall = time.perf_counter() - start
+    first_chunk = marks[0][1] if marks else float("nan")
+    return {
+        "force_closure": float(res.force_closure.mean()),
+        "median_q": float(np.median(res.q)),
+        "median_q_force_closure": float(np.median(res.q[res.force_closure]))
+        if res.force_closure.any()
+        else 0.0,
+        "best_q": float(res.q.max()),
+        "wall_s": wall,
+        "first_chunk_s_incl_compile": first_chunk,
+        "surrogate_final_median": float(np.median(res.surrogate)),
+    }
+
+
+def run_sampling(mesh, n: int, count: int, keep: int, seed: int, chunk: int = 4096) -> dict:
+    start = time.perf_counter()
+    s = sample_grasps(mesh, n, count, method="antipodal", seed=seed, mu=MU)
+    t_sample = time.perf_counter() - start
+    screen = np.empty(count)
+    for lo in range(0, count, chunk):
+        hi = min(lo + chunk, count)
+        pad = chunk - (hi - lo)  # fixed chunk shape: one compilation
+        c = np.concatenate([s.contacts[lo:hi], np.repeat(s.contacts[hi - 1 : hi], pad, 0)])
+        nr = np.concatenate([s.normals[lo:hi], np.repeat(s.normals[hi - 1 : hi], pad, 0)])
+        v = signed_quality(c, nr, mesh.com, mu=MU, starts=8, iters=60, seed=lo).value
+        screen[lo:hi] = np.asarray(v)[: hi - lo]
+    t_screen = time.perf_counter() - start - t_sample
+    top = np.argsort(-screen)[:keep]
+    q = np.asarray(ferrari_canny(s.contacts[top], s.normals[top], mesh.com, mu=MU))
+    wall = time.perf_counter() - start
+    return {
+        "candidates": count,
+        "screened_force_closure": float(np.mean(screen > 0)),
+        "best_q": float(q.max()),
+        "median_q_of_top": float(np.median(q)),
+        "sample_s": t_sample,
+        "screen_s": t_screen,
+        "wall_s": wall,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--objects", nargs="*", default=list(OBJECTS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-sampling", action="store_true")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = ap.parse_args()
+    results = {"batch": args.batch, "steps": args.steps, "mu": MU, "devices": str(jax.devices())}
+    for name in args.objects:
+        n = OBJECTS[name]
+        mesh = load_mesh(name)
+        row = {
+            "contacts": n,
+            "synthesis": run_synthesis(mesh, n, args.batch, args.steps, args.seed),
+        }
+        if not args.no_sampling:
+            row["sampling"] = run_sampling(
+                mesh, n, args.batch * args.steps, args.batch, args.seed + 1
+            )
+            row["median_optimised_beats_best_sampled"] = (
+                row["synthesis"]["median_q"] > row["sampling"]["best_q"]
+            )
+        results[name] = row
+        print(name, json.dumps(row, indent=1), flush=True)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "synthesis.json"), "w") as fh:
+        json.dump(results, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""Grasp synthesis: contacts stay on the surface, Q rises, results match the certified reference."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from jaxgws.mesh import load_mesh
+from jaxgws.reference import certified_q
+from jaxgws.synthesis import SynthesisResult, optimize
+
+BATCH, STEPS = 8, 50
+
+
+def surface_distance(tm: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Exact distance of each point to the mesh (every triangle tested)."""
+    tris = tm.triangles
+    out = []
+    for p in points.reshape(-1, 3):
+        q = trimesh.triangles.closest_point(tris, np.repeat(p[None], len(tris), axis=0))
+        out.append(np.linalg.norm(q - p, axis=1).min())
+    return np.array(out).reshape(points.shape[:-1])
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return load_mesh(trimesh.creation.icosphere(subdivisions=2, radius=0.05))
+
+
+@pytest.fixture(scope="module")
+def sphere_run(sphere) -> SynthesisResult:
+    return optimize(sphere, 3, batch=BATCH, steps=STEPS, seed=0)
+
+
+def test_result_shapes(sphere_run):
+    r = sphere_run
+    assert r.contacts.shape == (BATCH, 3, 3) and r.normals.shape == (BATCH, 3, 3)
+    assert r.faces.shape == (BATCH, 3) and r.q.shape == (BATCH,)
+    assert r.q_history.shape == (STEPS, BATCH)
+    assert r.force_closure.dtype == bool and r.feasible.all()
+    np.testing.assert_allclose(np.linalg.norm(r.normals, axis=-1), 1.0, atol=1e-12)
+
+
+def test_contacts_stay_on_the_surface(sphere, sphere_run):
+    d = surface_distance(sphere.trimesh, sphere_run.contacts)
+    assert d.max() < 1e-6
+    # ... on the face they report.
+    tri = sphere.triangles[sphere_run.faces]
+    from_face = surface_distance_to_faces(tri, sphere_run.contacts)
+    assert from_face.max() < 1e-9
+
+
+def surface_distance_to_faces(tri: np.ndarray, points: np.ndarray) -> np.ndarray:
+    flat_t = tri.reshape(-1, 3, 3)
+    flat_p = points.reshape(-1, 3)
+    q = trimesh.triangles.closest_point(flat_t, flat_p)
+    return np.linalg.norm(q - flat_p, axis=1)
+
+
+def test_optimisation_reaches_symmetric_force_closure_on_sphere(sphere_run):
+    r = sphere_run
+    assert r.force_closure.all()
+    # The surrogate rose from the random starts (some of which were not force closure).
+    assert np.median(r.q_history[-1]) > np.median(r.q_history[0])
+    assert np.all(r.q_history[-1] >= r.q_history[0] - 1e-9)
+    # Symmetric optimum: three contacts spread on a great circle, the normals cancel out.
+    assert np.all(np.linalg.norm(r.normals.sum(axis=1), axis=-1) < 0.3)
+    u = r.contacts / np.linalg.norm(r.contacts, axis=-1, keepdims=True)
+    cos = np.einsum("bid,bjd->bij", u, u)[:, [0, 0, 1], [1, 2, 2]]
+    assert np.all(cos < np.cos(np.radians(100)))
+
+
+def test_rescored_q_matches_certified_reference(sphere, sphere_run):
+    r = sphere_run
+    cert = certified_q(r.contacts[:3], r.normals[:3], sphere.com, mu=0.3)
+    np.testing.assert_allclose(r.q[:3], cert.upper, rtol=1e-6)
+
+
+def test_box_with_face_normals_region_and_min_distance():
+    box = load_mesh(trimesh.creation.box(extents=(0.06, 0.08, 0.1)))
+    lo, hi = np.array([-0.05, -0.05, -0.03]), np.array([0.05, 0.05, 0.03])
+    r = optimize(
+        box,
+        3,
+        batch=4,
+        steps=40,
+        normals="face",
+        min_distance=0.02,
+        region=(lo, hi),
+        seed=1,
+    )
+    assert r.feasible.all()
+    assert np.all((r.contacts >= lo - 1e-9) & (r.contacts <= hi + 1e-9))
+    i, j = np.triu_indices(3, 1)
+    assert np.linalg.norm(r.contacts[:, i] - r.contacts[:, j], axis=-1).min() >= 0.02 - 1e-9
+    assert np.median(r.q_history[-1]) > np.median(r.q_history[0])
+    # Face normals of the box are axis-aligned.
+    assert np.allclose(np.abs(r.normals).max(axis=-1), 1.0)
+    assert surface_distance(box.trimesh, r.contacts).max() < 1e-6
+
+
+def test_validation(sphere):
+    with pytest.raises(ValueError):
+        optimize(sphere, 1, batch=2, steps=2)
+    with pytest.raises(ValueError):
+        optimize(sphere, 3, batch=2, steps=2, norm="l2")
+    with pytest.raises(ValueError):
+        optimize(sphere, 3, batch=2, steps=2, region=([0, 0, 0],))
+    with pytest.raises(ValueError):
+        optimize(sphere, 3, batch=2, steps=2, region=([0, 0, 0], -1.0))
+    with pytest.raises(ValueError):
+        optimize(sphere, 3, batch=2, steps=2, min_distance=-1.0)
+    with pytest.raises(ValueError):
+        optimize(sphere, 3, batch=2, steps=2, normals="flat")
+
+
+def test_cli_synth_writes_npz_and_figures(tmp_path, sphere):
+    from jaxgws.cli import main
+
+    mesh_file = tmp_path / "ball.ply"
+    sphere.trimesh.export(mesh_file)
+    out = tmp_path / "best.npz"
+    argv = ["synth", "--mesh", str(mesh_file), "--contacts", "3", "--batch", str(BATCH)]
+    argv += ["--steps", str(STEPS), "--keep", "2", "-o", str(out), "--quiet"]
+    assert main(argv) == 0
+    with np.load(out) as d:
+        assert d["contacts"].shape == (2, 3, 3) and d["normals"].shape == (2, 3, 3)
+        assert d["q"][0] >= d["q"][1] > 0
+    assert (tmp_path / "best.png").stat().st_size > 0
+    assert (tmp_path / "best_q.png").stat().st_size > 0
+    assert main(["synth", "--mesh", str(mesh_file), "--contacts", "1", "-o", str(out)]) == 2
