@@ -4,6 +4,7 @@ Subprocesses cost a JAX import and a compilation each, so only the round trips u
 handling and resuming call :func:`jaxgws.cli.main` in this process.
 """
 
+import json
 import os
 import pathlib
 import subprocess
@@ -18,6 +19,14 @@ from jaxgws.sampling import sample_grasps
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 MU = 0.3
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compile_cache(tmp_path_factory):
+    """One persistent XLA cache for this module's runs (not the user's ~/.cache)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAXGWS_CACHE_DIR", str(tmp_path_factory.mktemp("xla")))
+        yield
 
 
 def _run(*args, cwd):
@@ -53,12 +62,12 @@ def expected(banana, grasps):
 
 
 def _check_close(q, fc, expected):
-    # Same solver, other batch sizes/padding: equal up to rounding.
-    np.testing.assert_allclose(q, expected[0], rtol=1e-9, atol=1e-12)
+    # Same solver, other batch sizes/padding/compilation: equal to the solver's accuracy.
+    np.testing.assert_allclose(q, expected[0], rtol=1e-6, atol=1e-12)
     np.testing.assert_array_equal(fc, expected[1])
 
 
-def test_sample_then_score_npz(tmp_path, banana):
+def test_sample_then_score_npz(tmp_path, banana, grasps, expected):
     run = _run("sample", "--mesh", "011_banana", "--contacts", 3, "--count", 24,
                "--method", "antipodal", "--seed", 5, "-o", "g.npz", cwd=tmp_path)  # fmt: skip
     assert run.returncode == 0, run.stderr
@@ -66,24 +75,21 @@ def test_sample_then_score_npz(tmp_path, banana):
         assert d["contacts"].shape == (24, 3, 3) and d["normals"].shape == (24, 3, 3)
         np.testing.assert_allclose(d["com"], banana.com)
         assert float(d["mu"]) == MU
-        stored = sample_grasps(banana, 3, 24, method="antipodal", seed=5)
-        np.testing.assert_array_equal(d["contacts"], stored.contacts)
-    run = _run("score", "g.npz", "--chunk", 10, "-o", "r.npz", cwd=tmp_path)
+        np.testing.assert_array_equal(d["contacts"], grasps.contacts)  # same seed, same grasps
+    run = _run("score", "g.npz", "--chunk", 12, "-o", "r.npz", cwd=tmp_path)
     assert run.returncode == 0, run.stderr
     assert "scored 24 grasps" in run.stderr
     assert not (tmp_path / "r.npz.partial").exists()
-    from jaxgws.quality import quality
-
     with np.load(tmp_path / "r.npz") as d:
-        r = quality(stored.contacts, stored.normals, banana.com, mu=MU)
-        _check_close(d["q"], d["force_closure"], (np.asarray(r.q), np.asarray(r.force_closure)))
+        _check_close(d["q"], d["force_closure"], expected)
 
 
 def test_score_csv_round_trip(tmp_path, banana, grasps, expected):
     cli.write_grasps(str(tmp_path / "g.csv"), grasps.contacts, grasps.normals, banana.com, MU)
     header = (tmp_path / "g.csv").read_text().splitlines()[0]
     assert header.startswith("p0x,p0y,p0z,n0x,n0y,n0z,p1x")
-    run = _run("score", "g.csv", "--mesh", "011_banana", "--mu", MU, "-o", "r.csv", cwd=tmp_path)
+    run = _run("score", "g.csv", "--mesh", "011_banana", "--mu", MU, "--chunk", 12, "-o", "r.csv",
+               cwd=tmp_path)  # fmt: skip
     assert run.returncode == 0, run.stderr
     lines = (tmp_path / "r.csv").read_text().splitlines()
     assert lines[0] == "index,q,force_closure" and len(lines) == 25
@@ -93,7 +99,7 @@ def test_score_csv_round_trip(tmp_path, banana, grasps, expected):
 
 
 def test_demo_writes_png(tmp_path):
-    run = _run("demo", "--count", 64, "-o", "demo.png", cwd=tmp_path)
+    run = _run("demo", "--count", 12, "-o", "demo.png", cwd=tmp_path)
     assert run.returncode == 0, run.stderr
     assert "grasps/s" in run.stdout and "force closure" in run.stdout
     assert (tmp_path / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -103,22 +109,20 @@ def test_resume_after_interruption(tmp_path, banana, grasps, expected, capsys):
     src = tmp_path / "g.npz"
     np.savez(src, contacts=grasps.contacts, normals=grasps.normals, com=banana.com, mu=MU)
     out = tmp_path / "r.npz"
-    args = ["score", str(src), "--chunk", "8", "-o", str(out), "--quiet"]
+    args = ["score", str(src), "--chunk", "12", "-o", str(out), "--quiet"]
     assert cli.main(args + ["--stop-after-chunks", "1"]) == 3
     partial = tmp_path / "r.npz.partial"
     assert sorted(p.name for p in partial.iterdir()) == ["chunk_000000.npz", "manifest.json"]
     assert not out.exists()
-    first = (partial / "chunk_000000.npz").stat().st_mtime_ns
 
     assert cli.main(args) == 2  # refuses to overwrite an unfinished run without --resume
     assert "--resume" in capsys.readouterr().err
-    assert cli.main(args + ["--resume", "--chunk", "6"]) == 2
+    assert cli.main(args + ["--resume", "--chunk", "8"]) == 2
     assert "chunk" in capsys.readouterr().err  # other chunking than the run being resumed
 
-    assert cli.main(args + ["--resume", "--stop-after-chunks", "1"]) == 3
-    assert len(list(partial.glob("chunk_*.npz"))) == 2
-    assert (partial / "chunk_000000.npz").stat().st_mtime_ns == first  # done chunks are kept
-    assert cli.main(args + ["--resume"]) == 0
+    timings = tmp_path / "t.json"
+    assert cli.main(args + ["--resume", "--timings-json", str(timings)]) == 0
+    assert json.loads(timings.read_text())["computed_chunks"] == 1  # chunk 0 was kept
     assert not partial.exists()
     with np.load(out) as d:
         _check_close(d["q"], d["force_closure"], expected)

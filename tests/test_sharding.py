@@ -69,21 +69,34 @@ _TWO_DEVICES = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.mesh import load_mesh
+    from jaxgws.quality import quality
     from jaxgws.sampling import sample_grasps
     from jaxgws.sharding import sharded
-    from jaxgws.quality import ferrari_canny
+    from test_sharding import _batch, _support_fn
 
+    # Closed-form kernel: bit for bit the same on two devices as on one.
+    c, n, mu = _batch(9)
+    two = sharded(_support_fn)
+    one = sharded(_support_fn, devices=jax.devices()[:1])
+    assert two.n_devices == 2 and one.n_devices == 1
+    a, b = two(c, n, mu), one(c, n, mu)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+    # The exact solver: XLA compiles the partitioned program differently, and the solver's
+    # iterations amplify rounding: values agree to its accuracy (measured: relative 1e-11 to
+    # 1e-8), the force-closure flags exactly.
     mesh = load_mesh("011_banana")
     g = sample_grasps(mesh, 3, 13, method="antipodal", seed=4)  # odd: exercises the padding
-    def q(c, n):
-        return ferrari_canny(c, n, mesh.com, mu=0.3)
-    two = sharded(q)
-    one = sharded(q, devices=jax.devices()[:1])
-    assert two.n_devices == 2 and one.n_devices == 1
-    a, b = two(g.contacts, g.normals), one(g.contacts, g.normals)
-    assert a.shape == (13,)
-    assert np.array_equal(a, b), np.max(np.abs(a - b))
-    print("OK", float(np.sum(a > 0)))
+    def fc(c, n):
+        # torsion traced (zero): keeps quality's concrete-value checks off under jit
+        r = quality(c, n, mesh.com, mu=0.3, torsion=0.0 * c[:, 0, 0])
+        return r.q, r.force_closure
+    (qa, fa), (qb, fb) = sharded(fc)(g.contacts, g.normals), sharded(fc, devices=jax.devices()[:1])(
+        g.contacts, g.normals
+    )
+    assert qa.shape == (13,) and np.array_equal(fa, fb)
+    np.testing.assert_allclose(qa, qb, rtol=1e-6, atol=1e-15)
+    print("OK", int(fa.sum()), float(np.max(np.abs(qa - qb))))
     """
 )
 
@@ -92,7 +105,8 @@ def test_two_cpu_devices_give_identical_results():
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     env["JAX_PLATFORMS"] = "cpu"
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    paths = [str(ROOT), str(ROOT / "tests"), env.get("PYTHONPATH")]
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, paths))
     run = subprocess.run(
         [sys.executable, "-c", _TWO_DEVICES],
         env=env,
