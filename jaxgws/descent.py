@@ -41,8 +41,8 @@ class DescentOptions(NamedTuple):
       max_step: largest step on the sphere (radians, in preconditioned coordinates).
     """
 
-    iterations: int = 40
-    width_start: float = 0.3
+    iterations: int = 60
+    width_start: float = 10.0
     width_end: float = 1e-10
     floor: float = 0.3
     max_step: float = 0.5

@@ -320,6 +320,7 @@ def _solve(c: _Contacts, lam: float, tol: float, max_iter: int, seed: int) -> Ce
         # Only points clearly beyond their facet cut anything off; the rest are roundoff.
         keep = (hval - dist > _ZERO * radius) & inner.novel(new, _ZERO * radius * weight)
         if stall >= _STALL or not np.any(keep):
+            print("STOP", stall, hval - dist, inner.novel(new, _ZERO * radius * weight), lower, upper)
             break
         inner.add(new[keep])
     return CertifiedSolution(lower, upper, u_best, it, False)

@@ -129,7 +129,7 @@ def hull_weights(points: jax.Array, iters: int = 200) -> jax.Array:
 def envelope_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array:
     """``s(u)`` at a (fixed) minimiser ``u``, with the envelope-theorem gradient w.r.t. the grasp.
 
-    The value is :func:`surrogate_value`. Where ``max_i a_i(u) <= 0`` (outside force closure,
+    The value is :func:`surrogate_value`. Where ``max_i a_i(u) <= 1e-12`` (outside force closure,
     ``S = -dist(0, K)``) the gradient is ``sum_i w_i grad a_i(u)`` with ``w`` the weights of the
     nearest point of the hull of the support points (:func:`hull_weights`): the exact gradient of
     ``-dist(0, K)`` at its minimiser even when several contacts tie, where the plain gradient of
@@ -139,7 +139,9 @@ def envelope_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array:
     value = combine(a, norm) + jnp.minimum(0.0, jnp.max(a))
     pts = jax.lax.stop_gradient(support_points(u, grasp))
     w = jax.lax.stop_gradient(hull_weights(pts))
-    outside = jax.lax.stop_gradient(jnp.max(a) <= 0)
+    # On the boundary of force closure (h(u) = 0 up to rounding) the hull weights are the right
+    # first-order information too: use them there as well.
+    outside = jax.lax.stop_gradient(jnp.max(a) <= 1e-12)
     smooth = jnp.where(outside, jnp.sum(w * a), combine(a, norm))
     return jax.lax.stop_gradient(value) + smooth - jax.lax.stop_gradient(smooth)
 
