@@ -107,6 +107,11 @@ def _say(args: argparse.Namespace, *lines: str) -> None:
             print(line, file=sys.stderr)
 
 
+def _rate(count: int, seconds: float) -> str:
+    rate = count / seconds
+    return f"{rate:,.0f}" if rate >= 100 else f"{rate:.3g}"
+
+
 def _setup_jax(args: argparse.Namespace) -> None:
     import jax
 
@@ -644,7 +649,7 @@ def run_score(args: argparse.Namespace) -> int:
     if args.timings_json:
         with open(args.timings_json, "w") as fh:
             json.dump(timings, fh, indent=1)
-    rate = f", {k / t_compute:,.0f} grasps/s" if t_compute > 0 and ran == len(starts) else ""
+    rate = f", {_rate(k, t_compute)} grasps/s" if t_compute > 0 and ran == len(starts) else ""
     _say(
         args,
         f"scored {k} grasps ({int(fc.sum())} force closure) with --method {args.method}"
@@ -773,7 +778,7 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"{r:>4} {i:>6} {q[i]:>12.4e}  {'yes' if fc[i] else 'no'}")
     print(
         f"sampling {t_sample:.2f} s; compile {t_compile:.2f} s; scoring {t_score:.2f} s = "
-        f"{args.count / t_score:,.0f} grasps/s after compilation"
+        f"{_rate(args.count, t_score)} grasps/s after compilation"
     )
     best = int(order[0])
     _plot_png(
