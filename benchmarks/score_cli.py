@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -78,6 +79,7 @@ def main() -> int:
         wall, rss, code = _child(cmd, work / f"score_{chunk}.log")
         if code != 0:
             print((work / f"score_{chunk}.log").read_text()[-3000:], file=sys.stderr)
+            print(f"(files kept in {work})", file=sys.stderr)
             return code
         t = json.loads(timings.read_text())
         with np.load(out) as d:
@@ -97,6 +99,7 @@ def main() -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"base_rss_mib": base_rss, "sample_s": t_sample, "rows": rows}, fh, indent=1)
+    shutil.rmtree(work)  # kept only when a run fails, for its log
     return 0
 
 
