@@ -117,9 +117,9 @@ def main() -> None:
             )
         results[name] = row
         print(name, json.dumps(row, indent=1), flush=True)
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "synthesis.json"), "w") as fh:
-        json.dump(results, fh, indent=1)
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "synthesis.json"), "w") as fh:
+            json.dump(results, fh, indent=1)
 
 
 if __name__ == "__main__":

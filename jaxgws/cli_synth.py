@@ -45,6 +45,14 @@ def configure(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--normals", choices=("smooth", "face"), default="smooth")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--exact-every", type=int, default=4,
+        help="inject the exact solver's minimiser every N steps (0: never; default 4)",
+    )  # fmt: skip
+    p.add_argument(
+        "--reseed-starts", type=int, default=16,
+        help="fresh random directions per grasp every 5 steps (default 16)",
+    )  # fmt: skip
     p.add_argument("--keep", type=int, default=1, help="best grasps written (default 1)")
     p.add_argument("-o", "--output", default="best.npz", help="output .npz (default best.npz)")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG figures")
@@ -165,7 +173,9 @@ def run(args: argparse.Namespace) -> int:
             min_distance=args.min_distance,
             region=region,
             normals=args.normals,
-            chunk=max(1, min(25, args.steps // 20 or 1)),
+            exact_every=args.exact_every,
+            reseed_starts=args.reseed_starts,
+            chunk=20,
             callback=callback,
         )
     except ValueError as err:

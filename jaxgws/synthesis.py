@@ -366,9 +366,9 @@ def optimize(
     inner_iters: int = 4,
     reseed_every: int = 5,
     reseed_starts: int = 16,
-    exact_every: int = 10,
+    exact_every: int = 4,
     init: tuple[Any, Any] | None = None,
-    chunk: int = 25,
+    chunk: int = 20,
     callback: Callable[[int, np.ndarray], None] | None = None,
     exact: bool = True,
 ) -> SynthesisResult:

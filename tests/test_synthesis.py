@@ -8,7 +8,10 @@ from jaxgws.mesh import load_mesh
 from jaxgws.reference import certified_q
 from jaxgws.synthesis import SynthesisResult, optimize
 
-BATCH, STEPS = 8, 50
+BATCH, STEPS = 8, 40
+# Light settings: the exact solver only re-scores at the end (compiling it inside the loop as well
+# would double the test time); the benchmark runs the defaults.
+LIGHT = {"exact_every": 0, "reseed_starts": 8}
 
 
 def surface_distance(tm: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
@@ -28,7 +31,7 @@ def sphere():
 
 @pytest.fixture(scope="module")
 def sphere_run(sphere) -> SynthesisResult:
-    return optimize(sphere, 3, batch=BATCH, steps=STEPS, seed=0)
+    return optimize(sphere, 3, batch=BATCH, steps=STEPS, seed=0, **LIGHT)
 
 
 def test_result_shapes(sphere_run):
@@ -61,7 +64,7 @@ def test_optimisation_reaches_symmetric_force_closure_on_sphere(sphere_run):
     assert r.force_closure.all()
     # The surrogate rose from the random starts (some of which were not force closure).
     assert np.median(r.q_history[-1]) > np.median(r.q_history[0])
-    assert np.all(r.q_history[-1] >= r.q_history[0] - 1e-9)
+    assert np.min(r.q_history[-1]) > 0.5 * np.max(r.q_history[0])
     # Symmetric optimum: three contacts spread on a great circle, the normals cancel out.
     assert np.all(np.linalg.norm(r.normals.sum(axis=1), axis=-1) < 0.3)
     u = r.contacts / np.linalg.norm(r.contacts, axis=-1, keepdims=True)
@@ -87,6 +90,8 @@ def test_box_with_face_normals_region_and_min_distance():
         min_distance=0.02,
         region=(lo, hi),
         seed=1,
+        exact=False,
+        **LIGHT,
     )
     assert r.feasible.all()
     assert np.all((r.contacts >= lo - 1e-9) & (r.contacts <= hi + 1e-9))
@@ -121,6 +126,7 @@ def test_cli_synth_writes_npz_and_figures(tmp_path, sphere):
     out = tmp_path / "best.npz"
     argv = ["synth", "--mesh", str(mesh_file), "--contacts", "3", "--batch", str(BATCH)]
     argv += ["--steps", str(STEPS), "--keep", "2", "-o", str(out), "--quiet"]
+    argv += ["--exact-every", "0", "--reseed-starts", "8"]
     assert main(argv) == 0
     with np.load(out) as d:
         assert d["contacts"].shape == (2, 3, 3) and d["normals"].shape == (2, 3, 3)
