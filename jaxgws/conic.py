@@ -104,6 +104,7 @@ class Solution(NamedTuple):
       iterations: ``()`` int32 ADMM iterations done.
       primal_residual: ``()`` ``||A x - z||_inf``.
       dual_residual: ``()`` ``||P x + q + A'y||_inf``.
+      rho: ``()`` the final ADMM step parameter (of the scaled problem).
     """
 
     x: jax.Array
@@ -114,6 +115,7 @@ class Solution(NamedTuple):
     iterations: jax.Array
     primal_residual: jax.Array
     dual_residual: jax.Array
+    rho: jax.Array
 
 
 # ----------------------------------------------------------------------------------------------
@@ -329,6 +331,7 @@ def _inf_norm(v: jax.Array) -> jax.Array:
         "sigma",
         "alpha",
         "scaling_passes",
+        "adaptive_rho",
     ),
 )
 def solve(
@@ -344,6 +347,7 @@ def solve(
     sigma: float = 1e-6,
     alpha: float = 1.6,
     scaling_passes: int = 10,
+    adaptive_rho: bool = True,
     x0: jax.Array | None = None,
 ) -> Solution:
     """Solve one problem (jitted, vmap-compatible; ``cones`` and the options are static).
@@ -357,6 +361,7 @@ def solve(
       eps_infeasible: tolerance of the infeasibility certificates (default ``1e-7`` / ``1e-4``).
       rho, sigma, alpha: ADMM step (initial), proximal weight and relaxation.
       scaling_passes: Ruiz equilibration passes (0: none).
+      adaptive_rho: adapt ``rho`` to the residual ratio at every check.
       x0: optional ``(n,)`` warm start.
 
     Returns:
@@ -446,6 +451,10 @@ def solve(
         )
         new_rho = jnp.clip(state.rho * jnp.sqrt(jnp.maximum(ratio, tiny)), 1e-6, 1e6)
         change = (new_rho > 5.0 * state.rho) | (new_rho < 0.2 * state.rho)
+        # Only at checks 1, 2, 4, 8, ...: finitely many changes in any window keep ADMM's
+        # convergence (updating at every check can cycle on LP-like problems).
+        seg = k // check_every
+        change = change & adaptive_rho & ((seg & (seg - 1)) == 0)
         rho_next = jnp.where(change & jnp.isfinite(new_rho), new_rho, state.rho)
         return _State(x, z, y, dx, dy, rho_next, k, status, r_prim, r_dual)
 
@@ -468,7 +477,7 @@ def solve(
     obj = 0.5 * x @ (prob.P @ x) + prob.q @ x
     obj = jnp.where(out.status == PRIMAL_INFEASIBLE, jnp.inf, obj)
     obj = jnp.where(out.status == DUAL_INFEASIBLE, -jnp.inf, obj)
-    return Solution(x, z, y, obj, out.status, out.k, out.r_prim, out.r_dual)
+    return Solution(x, z, y, obj, out.status, out.k, out.r_prim, out.r_dual, out.rho)
 
 
 def least_squares(
