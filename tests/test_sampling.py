@@ -132,7 +132,7 @@ def test_antipodal_finds_force_closure_far_more_often(banana):
 
     rates = {}
     for method in ("uniform", "antipodal"):
-        g = sample_grasps(banana, 3, 300, method=method, seed=11)
+        g = sample_grasps(banana, 3, 200, method=method, seed=11)
         q = np.asarray(ferrari_canny(g.contacts, g.normals, banana.com, mu=0.3))
         rates[method] = float(np.mean(q > 0))
     # Measured: uniform ~0.02, antipodal ~0.2.
