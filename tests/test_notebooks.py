@@ -2,7 +2,6 @@
 
 import os
 import pathlib
-import re
 import shutil
 import subprocess
 import time
@@ -21,13 +20,6 @@ def notebook_paths() -> list[pathlib.Path]:
     return sorted(NOTEBOOKS.glob("*.ipynb"))
 
 
-def skip_missing_modules(nb) -> None:
-    """TEMPORARY, while the modules are being written: skip a notebook whose imports are missing."""
-    for cell in nb.cells:
-        for module in re.findall(r"^from (jaxgws\.\w+) import", cell.source, flags=re.M):
-            pytest.importorskip(module)
-
-
 def test_all_notebooks_present():
     assert tuple(p.stem for p in notebook_paths()) == EXPECTED
 
@@ -41,7 +33,6 @@ def test_notebook_runs(path, monkeypatch):
     paths = [str(ROOT), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(paths))
     nb = nbformat.read(path, as_version=4)
-    skip_missing_modules(nb)
     client = NotebookClient(
         nb,
         timeout=TIMEOUT_S,
