@@ -234,12 +234,12 @@ class _InnerHull:
         self.scale, self.eps, self.rng = scale, eps, rng
         self.points = points
         self.hull: ConvexHull | None = None
-        self._rebuild()
+        self.rebuild()
 
     def _shrunk(self, p: np.ndarray, eps: float) -> np.ndarray:
         return p * (1.0 - eps * self.rng.random((p.shape[0], 1))) * self.scale
 
-    def _rebuild(self) -> None:
+    def rebuild(self) -> None:
         for attempt in range(4):  # fresh random shrink, larger each time
             try:
                 self.hull = ConvexHull(
@@ -255,7 +255,7 @@ class _InnerHull:
         try:
             self.hull.add_points(self._shrunk(p, self.eps))
         except QhullError:
-            self._rebuild()
+            self.rebuild()
 
     def facets(self) -> tuple[np.ndarray, np.ndarray]:
         """Unit outward normals ``(f, 6)`` and origin distances ``(f,)`` in wrench coordinates."""
@@ -293,7 +293,7 @@ def _solve(c: _Contacts, lam: float, tol: float, max_iter: int, seed: int) -> Ce
         return zero._replace(direction=flat)
 
     inner = _InnerHull(pts, scale, float(np.clip(tol / 10.0, 1e-11, 1e-9)), rng)
-    lower, stall = 0.0, 0
+    lower, stall, restarts = 0.0, 0, 3
     for it in range(1, max_iter + 1):
         if inner.hull is None:  # Qhull failed for good: keep what is proved
             return CertifiedSolution(lower, upper, u_best, it, False)
@@ -320,8 +320,13 @@ def _solve(c: _Contacts, lam: float, tol: float, max_iter: int, seed: int) -> Ce
         # Only points clearly beyond their facet cut anything off; the rest are roundoff.
         keep = (hval - dist > _ZERO * radius) & inner.novel(new, _ZERO * radius * weight)
         if stall >= _STALL or not np.any(keep):
-            print("STOP", stall, hval - dist, inner.novel(new, _ZERO * radius * weight), lower, upper)
-            break
+            if restarts == 0:
+                break
+            # Stuck on a facet Qhull merged within its roundoff (its support point is a vertex
+            # already): a fresh random shrink changes the merges.
+            restarts, stall = restarts - 1, 0
+            inner.rebuild()
+            continue
         inner.add(new[keep])
     return CertifiedSolution(lower, upper, u_best, it, False)
 
