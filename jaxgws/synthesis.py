@@ -61,7 +61,7 @@ class SynthesisResult(NamedTuple):
       force_closure: ``(batch,)`` bool, whether the final grasp is force closure.
       q_history: ``(steps, batch)`` surrogate ``S`` at the start of each step (``= Q`` up to the
         tracking accuracy on force-closure grasps, ``< 0`` outside force closure).
-      surrogate: ``(batch,)`` surrogate of the final grasps at the tracked directions.
+      surrogate: ``(batch,)`` surrogate at the start of the last step (``q_history[-1]``).
       feasible: ``(batch,)`` bool, whether the final grasp meets ``min_distance`` and ``region``
         (to 1e-9 m).
     """
@@ -103,6 +103,7 @@ class _Params(NamedTuple):
     region_a: jax.Array
     region_b: jax.Array
     max_step: jax.Array
+    lr: jax.Array
 
 
 class _State(NamedTuple):
@@ -275,6 +276,7 @@ def _make_step(optimizer: optax.GradientTransformation, surf, prm, cfg):
             _grasp_step, in_axes=(0, 0, 0, None, None, None)
         )(state.contacts, state.faces, state.track, surf, prm, cfg)
         updates, opt_state = optimizer.update(loss_grad, state.opt_state, state.contacts)
+        updates = jax.tree_util.tree_map(lambda x: prm.lr * x, updates)
         contacts, faces = jax.vmap(_move, in_axes=(0, 0, 0, 0, None, None, None))(
             state.contacts, state.faces, updates, normals, surf, prm, cfg
         )
@@ -334,16 +336,22 @@ def _initial_contacts(mesh, n_contacts, batch, seed, kind, a, b):
     return pts[pick].reshape(batch, n_contacts, 3), fs[pick].reshape(batch, n_contacts)
 
 
-@functools.lru_cache(maxsize=32)
-def default_optimizer(length: float, steps: int, lr: float | None = None):
-    """Adam on contact positions, cosine-decayed to 5% over ``steps``.
+def default_lr(length: float, steps: int) -> float:
+    """Default step (m): ``clip(3 / steps, 0.002, 0.05) * length`` (``0.01 * length`` at 300 steps).
 
-    Default ``lr = clip(3 / steps, 0.002, 0.05) * length`` (``0.01 * length`` for 300 steps): the
-    contacts can travel a few characteristic lengths over the run whatever its length.
+    The contacts can travel a few characteristic lengths over the run, whatever its length.
     """
-    if lr is None:
-        lr = float(np.clip(3.0 / max(int(steps), 1), 0.002, 0.05)) * float(length)
-    return optax.adam(optax.cosine_decay_schedule(float(lr), max(int(steps), 1), alpha=0.05))
+    return float(np.clip(3.0 / max(int(steps), 1), 0.002, 0.05)) * float(length)
+
+
+@functools.lru_cache(maxsize=32)
+def default_optimizer(steps: int) -> optax.GradientTransformation:
+    """Adam with a unit learning rate cosine-decayed to 5% over ``steps``.
+
+    :func:`optimize` multiplies its updates by the (traced) ``lr``, so changing the mesh or the
+    step length does not recompile the loop.
+    """
+    return optax.adam(optax.cosine_decay_schedule(1.0, max(int(steps), 1), alpha=0.05))
 
 
 def optimize(
@@ -380,8 +388,9 @@ def optimize(
       batch, steps: grasps optimised in parallel and optimisation steps.
       mu, norm, torque_scale: friction coefficient, ``"linf"`` or ``"l1"``, torque scale (1/m).
       optimizer: an optax transformation applied to the (per-grasp normalised) loss gradient with
-        respect to the ``(batch, n, 3)`` contact positions; default :func:`default_optimizer`.
-      lr: learning rate (m per step) of the default optimiser (see :func:`default_optimizer`).
+        respect to the ``(batch, n, 3)`` contact positions, its updates used as they are (m);
+        default :func:`default_optimizer` scaled by ``lr``.
+      lr: step length (m) of the default optimiser; default :func:`default_lr`.
       seed: seed of the random starts and of the initial directions.
       min_distance: smallest allowed distance (m) between two contacts (hinge penalty).
       region: reachable region, a box ``(lo, hi)`` or a sphere ``(centre, radius)`` (hinge
@@ -458,6 +467,11 @@ def optimize(
     )
     contacts, faces = proj.point, proj.face
 
+    if optimizer is None:
+        optimizer = default_optimizer(steps)
+        scale = default_lr(mesh.length, steps) if lr is None else float(lr)
+    else:
+        scale = 1.0
     prm = _Params(
         com=jnp.asarray(mesh.com, dtype),
         mu=jnp.asarray(mu, dtype),
@@ -466,6 +480,7 @@ def optimize(
         region_a=jnp.asarray(ra, dtype),
         region_b=jnp.asarray(rb, dtype),
         max_step=surf.edge.astype(dtype),
+        lr=jnp.asarray(scale, dtype),
     )
     cfg = _Config(
         norm=norm,
@@ -481,8 +496,6 @@ def optimize(
         reseed_iters=40,
         exact_every=int(exact_every),
     )
-    if optimizer is None:
-        optimizer = default_optimizer(float(mesh.length), steps, None if lr is None else float(lr))
 
     key = jax.random.PRNGKey(seed)
     z0 = jax.vmap(lambda k: random_starts(k, int(directions), dtype))(jax.random.split(key, batch))
@@ -503,14 +516,8 @@ def optimize(
     final_normals = jax.jit(jax.vmap(lambda c, f: _normals_of(c, f, surf, cfg.normals)))(
         contacts, faces
     )
-    tstate, values = jax.jit(
-        jax.vmap(
-            lambda t, c, n: track(
-                t, _grasp(c, n, prm), norm=norm, iters=20, lr=0.005, smoothing=0.005
-            )
-        )
-    )(state.track, contacts, final_normals)
-    surrogate = np.asarray(jnp.min(values, axis=-1))
+    history = np.concatenate(history, axis=0)
+    surrogate = history[-1]
     c_np = np.asarray(contacts, dtype=np.float64)
     n_np = np.asarray(final_normals, dtype=np.float64)
     if exact:
@@ -534,7 +541,7 @@ def optimize(
         faces=np.asarray(faces, dtype=np.int64),
         q=np.asarray(q, dtype=np.float64),
         force_closure=np.asarray(q) > 0,
-        q_history=np.concatenate(history, axis=0),
+        q_history=history,
         surrogate=surrogate,
         feasible=feasible,
     )
