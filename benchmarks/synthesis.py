@@ -47,7 +47,10 @@ def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int) -> dict:
         steps=steps,
         mu=MU,
         seed=seed,
-        callback=lambda done, v: marks.append((done, time.perf_counter() - start)),
+        callback=lambda done, v: (
+            marks.append((done, time.perf_counter() - start)),
+            print(f"  step {done}: {time.perf_counter() - start:.0f} s", flush=True),
+        ),
     )
     wall = time.perf_counter() - start
     first_chunk = marks[0][1] if marks else float("nan")

@@ -5,9 +5,13 @@ Each of ``batch`` grasps starts from area-uniform random contacts
 
 1. refines ``K`` tracked minimising directions of the signed surrogate ``s`` for the current
    contacts (a few Adam steps each, :func:`jaxgws.surrogate.track`, under ``stop_gradient``);
-2. takes the Danskin gradient of ``S = s(u*)`` at the best tracked direction with respect to the
-   contacts, the normals following them (barycentric vertex normals,
-   :func:`jaxgws.surface.interpolated_normal`); ``S = Q`` on force-closure grasps and ``S < 0``
+   every few steps fresh random directions are descended and merged in, and the exact solver's
+   minimiser (:func:`jaxgws.quality.solve_direction`) replaces the worst tracked one: near the
+   boundary of force closure the minimum over directions is so sharp that descent alone reports
+   small positive values for grasps whose Q is 0, and the loop would stall there;
+2. takes the envelope (Danskin) gradient of ``S = s(u*)`` at the best tracked direction with
+   respect to the contacts (:func:`jaxgws.surrogate.envelope_value`), the normals following them
+   (barycentric vertex normals, :func:`jaxgws.surface.interpolated_normal`); ``S = Q`` on force-closure grasps and ``S < 0``
    (minus the distance of the origin to the hull of the cone bases) otherwise, so grasps that start
    outside force closure are pulled into it (:mod:`jaxgws.surrogate`);
 3. normalises that gradient per grasp (Q varies over orders of magnitude between and along runs),

@@ -103,6 +103,16 @@ def test_box_with_face_normals_region_and_min_distance():
     assert surface_distance(box.trimesh, r.contacts).max() < 1e-6
 
 
+def test_no_recompile_for_new_seed_lr_or_mesh_of_same_size(sphere, sphere_run):
+    from jaxgws.synthesis import _run_chunk
+
+    before = _run_chunk._cache_size()
+    other = load_mesh(trimesh.creation.icosphere(subdivisions=2, radius=0.08))
+    r = optimize(other, 3, batch=BATCH, steps=STEPS, seed=3, **{**LIGHT, "lr": 0.008})
+    assert _run_chunk._cache_size() == before
+    assert r.q.shape == (BATCH,)
+
+
 def test_validation(sphere):
     with pytest.raises(ValueError):
         optimize(sphere, 1, batch=2, steps=2)
