@@ -7,7 +7,9 @@ For each object (banana 3 contacts, power drill 4, bleach cleanser 5; mu = 0.3, 
   ``jaxgws.quality.ferrari_canny``), wall time (compilation included, and reported apart).
 - **sampling**: ``batch * steps`` antipodal candidates (``jaxgws.sampling.sample_grasps``), each
   screened with the signed surrogate (``jaxgws.surrogate.signed_quality``, a cheap multistart
-  descent: an upper bound on Q), the ``batch`` best re-scored exactly; best exact Q among them.
+  descent: an upper bound on Q), the ``batch`` (``--exact-top``) best re-scored exactly; best
+  exact Q among them. The screen overestimates sharp minima, so the best sample may hide outside
+  the re-scored top: raise ``--exact-top`` (exact scoring costs about 20 ms per grasp on a CPU).
 
 Targets: >= 90% of optimised grasps end force closure, and the median optimised Q exceeds the best
 sampled Q. Run: ``python benchmarks/synthesis.py [--batch 256 --steps 300 --objects ...]``.
@@ -101,6 +103,13 @@ def main() -> None:
     ap.add_argument("--objects", nargs="*", default=list(OBJECTS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-sampling", action="store_true")
+    ap.add_argument(
+        "--exact-top",
+        type=int,
+        default=0,
+        help="sampled candidates re-scored exactly, best by the screen (default: batch)",
+    )
+    ap.add_argument("--no-synthesis", action="store_true")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     results = {"batch": args.batch, "steps": args.steps, "mu": MU, "devices": str(jax.devices())}
@@ -112,16 +121,17 @@ def main() -> None:
             "synthesis": run_synthesis(mesh, n, args.batch, args.steps, args.seed),
         }
         if not args.no_sampling:
-            row["sampling"] = run_sampling(
-                mesh, n, args.batch * args.steps, args.batch, args.seed + 1
-            )
-            row["median_optimised_beats_best_sampled"] = (
-                row["synthesis"]["median_q"] > row["sampling"]["best_q"]
-            )
+            keep = args.exact_top or args.batch
+            row["sampling"] = run_sampling(mesh, n, args.batch * args.steps, keep, args.seed + 1)
+            if "synthesis" in row:
+                row["median_optimised_beats_best_sampled"] = (
+                    row["synthesis"]["median_q"] > row["sampling"]["best_q"]
+                )
         results[name] = row
         print(name, json.dumps(row, indent=1), flush=True)
         os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, "synthesis.json"), "w") as fh:
+        name_out = "synthesis.json" if not args.no_synthesis else "synthesis_sampling.json"
+        with open(os.path.join(args.out, name_out), "w") as fh:
             json.dump(results, fh, indent=1)
 
 
