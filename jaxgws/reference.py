@@ -22,6 +22,13 @@ For a direction ``u = (u_f, u_t)`` contact ``i`` sees ``v_i = u_f + u_t x r_i`` 
 
 These run Python loops over grasps and a 6-D Qhull per refinement step: they are test oracles,
 never the product path.
+
+Accuracy of the certified bracket. ``upper`` is ``h(u)`` evaluated in float64 (exact to ~1e-16
+relative). ``lower`` comes from Qhull's facet planes, which hold to Qhull's roundoff, about 1e-12
+in absolute terms for these wrench spaces (diameter ~1): a relative gap of 1e-8 is reached on the
+YCB sets, 1e-10 only on the larger Q (>~ 3e-3), not on banana's Q ~ 1e-4. When Qhull's roundoff stops progress the solver
+returns the bracket it has with ``converged=False`` instead of raising. Q below
+``1e-12 x`` the wrench-space radius is indistinguishable from roundoff and is reported as 0.
 """
 
 from __future__ import annotations
@@ -168,6 +175,13 @@ def _flat_direction(points: np.ndarray, scale: np.ndarray) -> np.ndarray | None:
     return u / np.linalg.norm(u)
 
 
+def _check_loop(tol: float, max_iter: int) -> None:
+    if not (isinstance(tol, (int, float, np.floating)) and 0 < float(tol) < 1):
+        raise ValueError(f"tol must be a number in (0, 1), got {tol!r}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+
+
 def certified_solve(
     contacts: ArrayLike,
     normals: ArrayLike,
@@ -193,9 +207,12 @@ def certified_solve(
       seed: seed of the random initial directions.
 
     Returns:
-      :class:`CertifiedSolution`. Grasps that are not force closure give ``lower = upper = 0``.
+      :class:`CertifiedSolution`. A grasp proved not force closure (a facet normal ``u`` with
+      ``h(u) = 0``, or a flat wrench space) gives ``lower = upper = 0``; one that runs out of steps
+      or stalls on Qhull's roundoff keeps its bracket with ``converged=False``.
     """
     norm = check_option("norm", norm, NORMS)
+    _check_loop(tol, max_iter)
     g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
     if g.batch_shape != ():
         raise ValueError(f"certified_solve takes one grasp (n, 3), got batch {g.batch_shape}")
@@ -354,9 +371,11 @@ def certified_q(
       max_iter: refinement steps per grasp; a grasp that runs out keeps its wider bracket.
 
     Returns:
-      :class:`CertifiedQ` of arrays with the batch shape; ``(0, 0)`` for non-force-closure grasps.
+      :class:`CertifiedQ` of arrays with the batch shape; ``(0, 0)`` for grasps proved not force
+      closure. See :func:`certified_solve` for one grasp with its direction and convergence flag.
     """
     norm = check_option("norm", norm, NORMS)
+    _check_loop(tol, max_iter)
     g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
     batch = g.batch_shape
     flat = [np.asarray(x, dtype=np.float64) for x in g.flatten()]
@@ -388,6 +407,9 @@ def qhull_q(
     Each cone is replaced by the inscribed m-sided pyramid with unit normal force: primitive forces
     ``n_i + mu (cos(2 pi k / m) t1 + sin(2 pi k / m) t2)``. L-inf: hull of the Minkowski sum of the
     sets ``{0} U {w_ik}`` (``(m + 1)^n`` points); L1: hull of the union of all ``w_ik`` and 0.
+
+    The L-inf hull is the paper's cost: 729 points for n = 3, m = 8 (about 1 s), 59049 for n = 5
+    (about a minute, with ~1e6 facets).
 
     Returns:
       ``B`` array: the smallest facet offset when the origin is strictly inside, else 0. A grasp whose
@@ -433,7 +455,7 @@ def _qhull_one(contacts, normals, com, mu, lam, m, norm) -> float:
     n = prim.shape[0]
     sets = np.concatenate([np.zeros((n, 1, 6)), prim], axis=1)  # (n, m + 1, 6)
     if norm == "l1":
-        pts = sets.reshape(-1, 6)[m:]  # one origin is enough
+        pts = np.concatenate([np.zeros((1, 6)), prim.reshape(-1, 6)])
     else:
         pts = sets[0]
         for i in range(1, n):  # Minkowski sum, all (m + 1)^n combinations
