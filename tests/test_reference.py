@@ -202,23 +202,36 @@ def test_two_antipodal_soft_contacts_are_force_closure():
 
 
 @pytest.mark.parametrize(
-    "name, idx, ms",
+    "name, idx, ms, floor",
     [
-        ("004_sugar_box_n4_l1_ts1", 1, (4, 8, 16, 32)),
-        ("004_sugar_box_n4_l1_ts1", 2, (4, 8, 16, 32)),
-        ("005_tomato_soup_can_n3_linf_ts10", 1, (4, 8)),
-        ("005_tomato_soup_can_n3_linf_ts10", 2, (4, 8)),
+        ("004_sugar_box_n4_l1_ts1", 1, (4, 8, 16, 32), 0.99),
+        ("004_sugar_box_n4_l1_ts1", 2, (4, 8, 16, 32), 0.99),
+        ("005_tomato_soup_can_n3_linf_ts10", 1, (4, 8), 0.9),
+        ("005_tomato_soup_can_n3_linf_ts10", 2, (4, 8), 0.7),
     ],
 )
-def test_qhull_below_certified_and_rising_with_m(certified_sets, name, idx, ms):
-    """Pyramids with m = 4, 8, 16, 32 sides are nested inscribed sets: Q_m rises toward Q."""
+def test_qhull_below_certified_and_rising_with_m(certified_sets, name, idx, ms, floor):
+    """Pyramids with m = 4, 8, 16, 32 sides are nested inscribed sets: Q_m rises toward Q.
+
+    (The L-inf hull has (m + 1)^n points, so L-inf stops at m = 8 to keep the test short.)
+    """
     d = certified_sets[name]
     q = [
         float(qhull_q(d["contacts"][idx], d["normals"][idx], d["com"], m=m, **_opts(d))) for m in ms
     ]
     assert all(b >= a * (1 - 1e-9) for a, b in zip(q[:-1], q[1:], strict=False))
     assert q[-1] <= d["q_upper"][idx] * (1 + 1e-9)
-    assert q[-1] > q[0] and q[-1] >= 0.7 * d["q_lower"][idx]
+    assert q[-1] > q[0] and q[-1] >= floor * d["q_lower"][idx]
+
+
+@pytest.mark.parametrize("name, i", [("004_sugar_box_n4_l1_ts1", 1), ("011_banana_n3_linf_ts1", 0)])
+def test_qhull_invariant_under_contact_order(certified_sets, name, i):
+    d = certified_sets[name]
+    perm = [2, 0, 1] + list(range(3, d["contacts"].shape[1]))
+    q = qhull_q(d["contacts"][i], d["normals"][i], d["com"], m=8, **_opts(d))
+    qp = qhull_q(d["contacts"][i][perm], d["normals"][i][perm], d["com"], m=8, **_opts(d))
+    assert q > 0
+    np.testing.assert_allclose(qp, q, rtol=1e-9)
 
 
 def test_qhull_non_force_closure_is_zero(certified_sets):
