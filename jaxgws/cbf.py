@@ -43,13 +43,19 @@ Known defects (the reason this is a reproduction path, never the default; see DE
   the Ferrari-Canny Q of the grasp.
 - ``S_i`` is always singular, so the coupling of Eq. (28) is built on a matrix that does not exist
   (see the pseudo-inverse above), and Eq. (20)/(28) divide by ``r_32``.
-- With the ``eps`` lower bounds the four minima are dominated by ``eps``: force-closure grasps admit
-  internal forces, so d2f and d1t are usually 0 and ``Q ~ sqrt(2 d1f)`` or ``sqrt(2 d2t)`` with
-  the bound ``f = eps`` active; values land in the paper's 1e-7 .. 1e-3 range whatever the grasp,
-  and a grasp that is not force closure can score higher than a good one.
-- Measured on random force-closure YCB grasps (mu = 0.3, lam = 1), the rank correlation with the
-  exact Q is near zero or negative (DESIGN.md: -0.06 banana, -0.25 power drill; see
-  ``benchmarks/results/paper_tables.md``).
+- With the ``eps`` lower bounds the minima are dominated by ``eps`` and by cancellation, not by
+  the grasp: force-closure grasps admit internal forces and torques, so d2f and d1t are 0 to
+  rounding, and the ``u_i`` of Eqs. (20)/(28) are not unit vectors, so with 4-5 contacts (often
+  with 3) d1f or d2t is 0 to rounding as well. Solved to convergence, Q is 1e-17 .. 1e-4 on the
+  YCB banana and at most ~5e-14 (rounding noise) on the power drill and bleach cleanser; the paper
+  reports 1e-7 .. 1e-3, consistent with its solver stopping earlier. Grasps that are *not* force
+  closure score higher: their forces cannot cancel, so d2f ~ eps^2. On the certified banana set of
+  ``tests/data`` (15 force-closure, 15 not), 13 of the 15 non-force-closure grasps get a larger
+  CBF Q (up to 2.5e-3) than every force-closure grasp (at most 3.3e-5).
+- Measured on 30 random force-closure YCB grasps each (mu = 0.3, lam = 1,
+  ``benchmarks/results/paper_tables.md``): Spearman rank correlation with the exact Q -0.20
+  (banana, 3 contacts), -0.17 (power drill, 4), -0.38 (bleach cleanser, 5); the CBF-best grasp
+  ranked 18th, 26th and 27th of 30 by the exact Q. DESIGN.md reports -0.06 and -0.25 on 40 grasps.
 
 Gradients with respect to the contacts, normals and centre of mass use the envelope theorem: the
 four problems are solved under ``stop_gradient`` and their objectives re-evaluated, differentiably,
