@@ -41,9 +41,9 @@ class DescentOptions(NamedTuple):
       max_step: largest step on the sphere (radians, in preconditioned coordinates).
     """
 
-    iterations: int = 60
+    iterations: int = 40
     width_start: float = 10.0
-    width_end: float = 1e-10
+    width_end: float = 1e-5
     floor: float = 0.3
     max_step: float = 0.5
 

@@ -11,6 +11,7 @@ active   a_i > 0, B_i u != 0      c_i + B_i^T B_i u / ||B_i u||    none
 inactive a_i < 0                  0                               none
 hinge    a_i = 0 (L-inf)           s_i (c_i + B_i^T B_i u/||.||)   s_i in [0, 1] / a_i = 0
 disk     B_i u = 0                 c_i + B_i^T p_i                 p_i, ||p_i|| <= 1 / B_i u = 0
+apex     B_i u = 0, a_i = 0        s_i c_i + B_i^T p_i             ||p_i|| <= s_i <= 1 / both
 ======== ======================== =============================== ==========================
 
 For L1 the subgradient is a convex combination over the contacts tied at the maximum
@@ -43,45 +44,49 @@ def _states(u: jax.Array, c: jax.Array, B: jax.Array, threshold: float, norm: st
     value = combine(a, norm)
     tol = threshold * value
     if norm == "linf":
-        disk = (t < tol) & (a > tol)
-        hinge = ~disk & (jnp.abs(a) <= tol)
-        inactive = ~disk & (a < -tol)
+        flat = t < tol
+        disk = flat & (a > tol)
+        apex = flat & (jnp.abs(a) <= tol)
+        hinge = ~flat & (jnp.abs(a) <= tol)
+        inactive = ~flat & (a < -tol)
     else:
         tied = a >= value - tol
         disk = tied & (t < tol)
         hinge = tied & ~disk  # "tied, smooth" for L1
         inactive = ~tied
-    return disk, hinge, inactive
+        apex = jnp.zeros_like(tied)
+    return disk, hinge, inactive, apex
 
 
 def _residual(z, c, B, states, norm):
-    disk, hinge, inactive = states
+    disk, hinge, inactive, apex = states
     n, m, _ = B.shape
     u, q = z[:6], z[6]
     bu, t, a, smooth = _pieces(u, c, B)
+    p = z[7:].reshape(n, m + 1)
+    weight, tangent = p[:, 0], p[:, 1:]
+    spread = jnp.einsum("nmk,nm->nk", B, tangent)
     if norm == "linf":
-        p = z[7:].reshape(n, m)
-        s = p[:, 0]
-        g = jnp.where(
-            disk[:, None],
-            c + jnp.einsum("nmk,nm->nk", B, p),
-            jnp.where(
-                hinge[:, None], s[:, None] * smooth, jnp.where(inactive[:, None], 0.0, smooth)
-            ),
+        g = jnp.select(
+            [disk[:, None], apex[:, None], hinge[:, None], inactive[:, None]],
+            [c + spread, weight[:, None] * c + spread, weight[:, None] * smooth, 0.0 * smooth],
+            smooth,
         )
-        hinge_eq = jnp.concatenate([a[:, None], p[:, 1:]], axis=1)
-        local = jnp.where(disk[:, None], bu, jnp.where(hinge[:, None], hinge_eq, p))
+        disk_eq = jnp.concatenate([weight[:, None], bu], axis=1)
+        apex_eq = jnp.concatenate([a[:, None], bu], axis=1)
+        hinge_eq = jnp.concatenate([a[:, None], tangent], axis=1)
+        local = jnp.select(
+            [disk[:, None], apex[:, None], hinge[:, None]], [disk_eq, apex_eq, hinge_eq], p
+        )
     else:
-        p = z[7:].reshape(n, m + 1)
-        weight, tangent = p[:, 0], p[:, 1:]
-        g = jnp.where(
-            disk[:, None],
-            weight[:, None] * c + jnp.einsum("nmk,nm->nk", B, tangent),
-            jnp.where(hinge[:, None], weight[:, None] * smooth, 0.0),
+        g = jnp.select(
+            [disk[:, None], hinge[:, None]],
+            [weight[:, None] * c + spread, weight[:, None] * smooth],
+            0.0 * smooth,
         )
         tied_eq = jnp.concatenate([(a - q)[:, None], tangent], axis=1)
         disk_eq = jnp.concatenate([(c @ u - q)[:, None], bu], axis=1)
-        local = jnp.where(disk[:, None], disk_eq, jnp.where(hinge[:, None], tied_eq, p))
+        local = jnp.select([disk[:, None], hinge[:, None]], [disk_eq, tied_eq], p)
     stationary = q * u - jnp.sum(g, axis=0)
     return jnp.concatenate([stationary, (u @ u - 1.0)[None], local.reshape(-1)])
 
@@ -100,7 +105,7 @@ def polish(
     hinge). Returns the unit direction ``(6,)`` found (possibly no better than ``u0``).
     """
     n, m, _ = B.shape
-    per_contact = m if norm == "linf" else m + 1
+    per_contact = m + 1
     u0 = u0 / jnp.linalg.norm(u0)
     states = _states(u0, c, B, threshold, norm)
 

@@ -39,8 +39,9 @@ class SolverOptions(NamedTuple):
     Attributes:
       random_directions: random seeds scored per grasp.
       screw_axes: axes per contact for the contact-screw seeds.
-      screw_starts: descent starts taken per contact from its best screws.
-      random_starts: descent starts taken from the best random seeds.
+      screw_starts: seeds kept per contact from its best screws.
+      random_starts: seeds kept from the best random directions.
+      descent_starts: descents run from the best seeds (all pair screws are seeds too).
       descent: options of the smoothed Newton descent.
       polish_candidates: best descent results that are polished.
       polish_thresholds: state-detection tolerances tried for each polished candidate.
@@ -49,8 +50,9 @@ class SolverOptions(NamedTuple):
 
     random_directions: int = 256
     screw_axes: int = 256
-    screw_starts: int = 4
-    random_starts: int = 4
+    screw_starts: int = 2
+    random_starts: int = 2
+    descent_starts: int = 12
     descent: DescentOptions = DescentOptions()
     polish_candidates: int = 4
     polish_thresholds: tuple[float, ...] = (0.3, 0.1, 0.03, 0.01)
@@ -107,7 +109,7 @@ def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     )
 
     scale = _precondition(arms)
-    y0 = unit(seeds / scale)
+    y0 = unit(_best(seeds, c, B, norm, options.descent_starts) / scale)
     y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
     found = jnp.concatenate([seeds, unit(scale * y)])
 
