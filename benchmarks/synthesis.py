@@ -116,10 +116,9 @@ def main() -> None:
     for name in args.objects:
         n = OBJECTS[name]
         mesh = load_mesh(name)
-        row = {
-            "contacts": n,
-            "synthesis": run_synthesis(mesh, n, args.batch, args.steps, args.seed),
-        }
+        row = {"contacts": n}
+        if not args.no_synthesis:
+            row["synthesis"] = run_synthesis(mesh, n, args.batch, args.steps, args.seed)
         if not args.no_sampling:
             keep = args.exact_top or args.batch
             row["sampling"] = run_sampling(mesh, n, args.batch * args.steps, keep, args.seed + 1)

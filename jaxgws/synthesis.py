@@ -238,13 +238,25 @@ def _reseed_one(tstate: TrackState, contacts, faces, key, surf, prm, cfg) -> Tra
     return TrackState(z[keep], m, v, eta, tstate.count)
 
 
+# Lighter exact-solver settings for the in-loop minimiser (fields absent from SolverOptions skipped).
+_LIGHT = {
+    "random_directions": 64,
+    "screw_axes": 64,
+    "screw_starts": 2,
+    "random_starts": 2,
+    "descent_starts": 4,
+    "polish_candidates": 2,
+}
+_LIGHT_SOLVER = SolverOptions()._replace(
+    **{k: v for k, v in _LIGHT.items() if k in SolverOptions._fields}
+)
+
+
 def _inject_exact(tstate: TrackState, contacts, faces, surf, prm, cfg) -> TrackState:
     """Replace the worst tracked direction by the exact solver's minimiser (one grasp)."""
     normals = _normals_of(contacts, faces, surf, cfg.normals)
     g = jax.tree_util.tree_map(jax.lax.stop_gradient, _grasp(contacts, normals, prm))
-    options = SolverOptions(
-        random_directions=64, screw_axes=64, screw_starts=2, random_starts=2, polish_candidates=2
-    )
+    options = _LIGHT_SOLVER
     u = solve_direction(g, cfg.norm, False, options)
     tau = torque_weight(g)
     values = jax.vmap(lambda z: surrogate_value(to_direction(z, tau), g, cfg.norm))(tstate.z)
