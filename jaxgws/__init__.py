@@ -1,7 +1,51 @@
-"""jaxgws: exact, batched, differentiable Ferrari-Canny grasp quality in JAX."""
+"""jaxgws: exact, batched, differentiable Ferrari–Canny grasp quality in JAX.
+
+The main entry points::
+
+    q = jaxgws.ferrari_canny(contacts, normals, com, mu=0.3)       # (..., n, 3) -> (...)
+    res = jaxgws.quality(contacts, normals, com, mu=0.3)           # .q, .direction, .force_closure
+    mesh = jaxgws.load_mesh("011_banana")                          # bundled YCB object
+    grasps = jaxgws.sample_grasps(mesh, 3, 1000, method="antipodal")
+
+Submodules: ``reference`` (CPU certified Q and the Qhull-m baseline), ``cbf`` (the seed paper's
+continuous boundary formulation, for reproduction), ``conic`` (batched SOCP solver), ``synthesis``
+(gradient-based grasp synthesis), ``plot`` (matplotlib helpers, imported on first use).
+"""
+
+import importlib
 
 from jaxgws.grasp import Grasp, make_grasp
+from jaxgws.mesh import ObjectMesh, bundled_objects, load_mesh
+from jaxgws.quality import QualityResult, SolverOptions, ferrari_canny, quality
+from jaxgws.resist import ResistResult, resist
+from jaxgws.sampling import SampledGrasps, sample_grasps
 from jaxgws.support import support_value
 
-__all__ = ["Grasp", "make_grasp", "support_value"]
+_LAZY = ("cbf", "conic", "plot", "reference", "synthesis", "surrogate")
+
+
+def __getattr__(name: str):
+    # Heavy or optional submodules (matplotlib, scipy's Qhull) load on first use.
+    if name in _LAZY:
+        return importlib.import_module(f"jaxgws.{name}")
+    raise AttributeError(f"module 'jaxgws' has no attribute {name!r}")
+
+
+__all__ = [
+    "Grasp",
+    "ObjectMesh",
+    "QualityResult",
+    "ResistResult",
+    "SampledGrasps",
+    "SolverOptions",
+    "bundled_objects",
+    "ferrari_canny",
+    "load_mesh",
+    "make_grasp",
+    "quality",
+    "resist",
+    "sample_grasps",
+    "support_value",
+    *_LAZY,
+]
 __version__ = "0.1.0"

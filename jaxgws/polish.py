@@ -96,7 +96,7 @@ def polish(
     c: jax.Array,
     B: jax.Array,
     norm: str,
-    threshold: float,
+    threshold: float | jax.Array,
     iterations: int = 10,
 ) -> jax.Array:
     """Newton-solve the optimality system for the contact states read off ``u0`` ``(6,)``.

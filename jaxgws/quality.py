@@ -23,11 +23,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from jaxgws import starts
 from jaxgws.descent import DescentOptions, descend, exact_value
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
 from jaxgws.polish import polish
+from jaxgws.sharding import batch_mesh
 from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values
 
 METHODS = ("exact", "cbf", "qhull")
@@ -81,9 +84,17 @@ def _precondition(arms: jax.Array) -> jax.Array:
     return jnp.concatenate([jnp.ones(3, arms.dtype), jnp.full(3, 1.0 / length, arms.dtype)])
 
 
+def _unit(x: jax.Array) -> jax.Array:
+    """Rows of ``x`` ``(..., 6)`` scaled to unit length (a zero row becomes ``e_1``)."""
+    length = jnp.linalg.norm(x, axis=-1, keepdims=True)
+    ok = length > 0
+    return jnp.where(ok, x / jnp.where(ok, length, 1.0), jnp.eye(6, dtype=x.dtype)[0])
+
+
 def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: str, k: int) -> jax.Array:
     """The ``k`` directions ``(k, 6)`` of ``directions`` ``(m, 6)`` with the lowest exact value."""
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(directions)
+    values = jnp.where(jnp.isfinite(values), values, jnp.inf)
     k = min(k, directions.shape[0])
     return directions[jax.lax.top_k(-values, k)[1]]
 
@@ -93,7 +104,7 @@ def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     c, B = contact_matrices(grasp, soft=soft)
     arms = lever_arms(grasp)
     dtype = c.dtype
-    unit = lambda x: x / jnp.linalg.norm(x, axis=-1, keepdims=True)  # noqa: E731
+    unit = _unit
 
     randoms = starts.random_directions(options.random_directions, dtype)
     screws = starts.contact_screws(arms, options.screw_axes)
@@ -114,12 +125,10 @@ def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     found = jnp.concatenate([seeds, unit(scale * y)])
 
     polish_from = _best(found, c, B, norm, options.polish_candidates)
-    polished = jnp.stack(
-        [
-            jax.vmap(lambda u: polish(u, c, B, norm, threshold))(polish_from)
-            for threshold in options.polish_thresholds
-        ]
-    ).reshape(-1, 6)
+    thresholds = jnp.asarray(options.polish_thresholds, dtype)
+    pairs_u = jnp.repeat(polish_from, thresholds.shape[0], axis=0)
+    pairs_t = jnp.tile(thresholds, polish_from.shape[0])
+    polished = jax.vmap(lambda u, t: polish(u, c, B, norm, t))(pairs_u, pairs_t)
     candidates = jnp.concatenate([found, polished])
     return _best(candidates, c, B, norm, 1)[0]
 
@@ -175,7 +184,7 @@ def quality(
     check_option("contact_model", contact_model, CONTACT_MODELS)
     check_option("method", method, METHODS)
     soft = contact_model == "soft"
-    if not soft and not isinstance(torsion, jax.core.Tracer) and jnp.any(jnp.asarray(torsion) != 0):
+    if not soft and not isinstance(torsion, jax.core.Tracer) and np.any(np.asarray(torsion) != 0):
         raise ValueError("torsion is used by contact_model='soft' only; set contact_model='soft'")
     grasp = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
     batch = grasp.batch_shape
@@ -186,7 +195,22 @@ def quality(
     options = SolverOptions() if options is None else options
     if not soft:
         grasp = grasp._replace(torsion=jnp.zeros_like(grasp.torsion))
-    q, u, closure = _quality_flat(grasp.flatten(), norm, soft, options)
+    flat = grasp.flatten()
+    size = flat.mu.shape[0]
+    # Pad the batch to a power of two (repeating grasps) so that nearby batch sizes share one
+    # compiled program: the CLI's last chunk, the tests' small sets.
+    padded = 1 << max(size - 1, 0).bit_length()
+    devices = jax.local_device_count()
+    traced = any(isinstance(x, jax.core.Tracer) for x in flat)
+    if devices > 1 and not traced:
+        padded = -(-padded // devices) * devices
+    index = np.arange(padded) % max(size, 1)
+    flat = jax.tree_util.tree_map(lambda x: x[index], flat)
+    if devices > 1 and not traced:
+        # Data parallel over the local devices: each grasp is independent, XLA splits the batch.
+        flat = jax.device_put(flat, NamedSharding(batch_mesh(), PartitionSpec("batch")))
+    q, u, closure = _quality_flat(flat, norm, soft, options)
+    q, u, closure = q[:size], u[:size], closure[:size]
     return QualityResult(q.reshape(batch), u.reshape(batch + (6,)), closure.reshape(batch))
 
 

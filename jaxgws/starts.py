@@ -41,8 +41,11 @@ def pair_axes(arms: jax.Array) -> jax.Array:
     n = arms.shape[0]
     i, j = np.triu_indices(n, 1)
     axis = arms[j] - arms[i]
-    length = jnp.sqrt(jnp.maximum(jnp.sum(axis**2, axis=-1, keepdims=True), 1e-300))
-    axis = axis / length
+    length = jnp.sqrt(jnp.sum(axis**2, axis=-1, keepdims=True))
+    # Coincident contacts have no line through them: any axis through the point will do.
+    fallback = jnp.zeros_like(axis).at[:, 0].set(1.0)
+    ok = length > 1e-12 * (1.0 + jnp.max(jnp.abs(arms)))
+    axis = jnp.where(ok, axis / jnp.where(ok, length, 1.0), fallback)
     axes = jnp.concatenate([axis, -axis])
     through = jnp.concatenate([arms[i], arms[i]])
     return jax.vmap(screw)(axes, through)

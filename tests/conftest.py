@@ -1,6 +1,7 @@
 """Tests run in float64: accuracy targets are stated for x64."""
 
 import pathlib
+import tempfile
 
 import jax
 import numpy as np
@@ -20,3 +21,10 @@ def load_certified(name: str) -> dict:
 @pytest.fixture(scope="session")
 def certified_sets() -> dict[str, dict]:
     return {p.stem: load_certified(p.stem) for p in sorted(DATA.glob("*.npz"))}
+
+
+# Compiled solver programs are shared between test files and xdist workers of one run.
+jax.config.update(
+    "jax_compilation_cache_dir", str(pathlib.Path(tempfile.gettempdir()) / "jaxgws-jit")
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

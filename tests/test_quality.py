@@ -1,0 +1,285 @@
+"""The exact solver against independent references: certified YCB intervals, the CPU certified
+reference, provable zeros, exact identities (rigid motion, scaling, orderings), finite differences.
+
+Batches are kept at sizes that pad to 16 or 32 grasps, so the whole file compiles few programs.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import load_certified
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxgws.quality import _quality_flat, ferrari_canny, quality
+from jaxgws.reference import certified_q
+from jaxgws.support import support_value
+
+SETS = [
+    "011_banana_n3_linf_ts1",
+    "035_power_drill_n4_linf_ts1",
+    "021_bleach_cleanser_n5_linf_ts1",
+    "005_tomato_soup_can_n3_linf_ts10",
+    "004_sugar_box_n4_l1_ts1",
+]
+
+
+def _kwargs(d: dict) -> dict:
+    return dict(mu=float(d["mu"]), torque_scale=float(d["torque_scale"]), norm=str(d["norm"]))
+
+
+@pytest.fixture(scope="module")
+def drill() -> dict:
+    return load_certified("035_power_drill_n4_linf_ts1")
+
+
+@pytest.fixture(scope="module")
+def banana() -> dict:
+    return load_certified("011_banana_n3_linf_ts1")
+
+
+@pytest.mark.parametrize("name", SETS)
+def test_matches_certified_intervals(name):
+    """Every shipped force-closure grasp: q inside [lower, upper], up to 1e-6 relative."""
+    d = load_certified(name)
+    res = quality(d["contacts"], d["normals"], d["com"], **_kwargs(d))
+    q = np.asarray(res.q)
+    assert np.all(q >= d["q_lower"] * (1 - 1e-9)), "q below the certified lower bound"
+    rel = np.abs(q - d["q_upper"]) / d["q_upper"]
+    assert rel.max() <= 1e-6, f"max relative error {rel.max():.2e}"
+    assert np.all(np.asarray(res.force_closure))
+    # q is h at the returned direction, evaluated exactly.
+    u = np.asarray(res.direction)
+    np.testing.assert_allclose(np.linalg.norm(u, axis=-1), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", SETS[:2] + SETS[4:])
+def test_non_force_closure_exactly_zero(name):
+    d = load_certified(name)
+    res = quality(d["nonfc_contacts"], d["nonfc_normals"], d["com"], **_kwargs(d))
+    assert np.all(np.asarray(res.q) == 0.0)
+    assert not np.any(np.asarray(res.force_closure))
+
+
+def test_provable_zeros():
+    """Two contacts (rotation about their line is free), and all normals alike (pull away)."""
+    rng = np.random.default_rng(0)
+    two = rng.normal(size=(16, 2, 3)) * 0.05
+    n_two = -two / np.linalg.norm(two, axis=-1, keepdims=True)
+    assert np.all(np.asarray(ferrari_canny(two, n_two, np.zeros(3), mu=0.5)) == 0.0)
+    pts = rng.normal(size=(16, 4, 3)) * 0.05
+    same = np.broadcast_to([0.0, 0.0, 1.0], pts.shape)
+    assert np.all(np.asarray(ferrari_canny(pts, same, np.zeros(3), mu=0.9)) == 0.0)
+
+
+def test_cube_faces_against_reference():
+    """Six contacts at the face centres of a cube: an FC grasp, compared with the CPU reference."""
+    a = 0.05
+    axes = np.concatenate([np.eye(3), -np.eye(3)])
+    contacts = a * axes
+    normals = -axes
+    for norm in ("linf", "l1"):
+        q = float(ferrari_canny(contacts, normals, np.zeros(3), mu=0.4, norm=norm))
+        lo, up = certified_q(contacts, normals, np.zeros(3), mu=0.4, norm=norm, tol=1e-9)
+        assert lo * (1 - 1e-9) <= q <= up * (1 + 1e-7)
+        # Six symmetric contacts: Q is at most the smallest single-axis torque capacity bound.
+        assert 0 < q <= 4 * 0.4 * a + 1e-12
+
+
+def test_rigid_motion_and_scaling(drill):
+    """Q is invariant under rotation/translation of the whole grasp, under reordering of the
+    contacts, and under scaling the object by s with torque_scale / s."""
+    c, n, com = drill["contacts"][:16], drill["normals"][:16], drill["com"]
+    q0 = np.asarray(ferrari_canny(c, n, com, mu=0.3))
+    rot, _ = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))
+    shift = np.array([0.3, -0.2, 0.1])
+    q_rot = np.asarray(ferrari_canny(c @ rot.T + shift, n @ rot.T, com @ rot.T + shift, mu=0.3))
+    np.testing.assert_allclose(q_rot, q0, rtol=1e-7)
+    perm = [2, 0, 3, 1]
+    np.testing.assert_allclose(
+        np.asarray(ferrari_canny(c[:, perm], n[:, perm], com, mu=0.3)), q0, rtol=1e-7
+    )
+    s = 3.0
+    q_big = np.asarray(ferrari_canny(s * c, n, s * com, mu=0.3, torque_scale=1 / s))
+    np.testing.assert_allclose(q_big, q0, rtol=1e-7)
+
+
+def test_orderings(drill):
+    """L1 <= L-inf <= n L1; more friction never lowers Q; a duplicated contact leaves L1 unchanged."""
+    c, n, com = drill["contacts"][:16], drill["normals"][:16], drill["com"]
+    q_inf = np.asarray(ferrari_canny(c, n, com, mu=0.3))
+    q_1 = np.asarray(ferrari_canny(c, n, com, mu=0.3, norm="l1"))
+    assert np.all(q_1 <= q_inf * (1 + 1e-9))
+    assert np.all(q_inf <= 4 * q_1 * (1 + 1e-9))
+    q_more = np.asarray(ferrari_canny(c, n, com, mu=0.5))
+    assert np.all(q_more >= q_inf * (1 - 1e-9))
+    assert np.all(q_more > q_inf * 1.01)  # strictly more on these grasps
+    dup_c = np.concatenate([c, c[:, :1]], axis=1)
+    dup_n = np.concatenate([n, n[:, :1]], axis=1)
+    np.testing.assert_allclose(
+        np.asarray(ferrari_canny(dup_c, dup_n, com, mu=0.3, norm="l1")), q_1, rtol=1e-7
+    )
+    # A duplicated contact doubles its force set in the Minkowski sum: L-inf can only grow.
+    assert np.all(np.asarray(ferrari_canny(dup_c, dup_n, com, mu=0.3)) >= q_inf * (1 - 1e-9))
+
+
+def test_batch_shapes_and_vmap_equal_loop(banana):
+    c, n, com = banana["contacts"][:4], banana["normals"][:4], banana["com"]
+    flat = np.asarray(ferrari_canny(c, n, com, mu=0.3))
+    loop = np.array([float(ferrari_canny(c[i], n[i], com, mu=0.3)) for i in range(4)])
+    np.testing.assert_allclose(flat, loop, rtol=1e-12)
+    grid = np.asarray(ferrari_canny(c.reshape(2, 2, 3, 3), n.reshape(2, 2, 3, 3), com, mu=0.3))
+    assert grid.shape == (2, 2)
+    np.testing.assert_allclose(grid.ravel(), flat, rtol=1e-12)
+    # Per-grasp mu and com broadcast against the batch.
+    per = np.asarray(ferrari_canny(c, n, np.broadcast_to(com, (4, 3)), mu=np.full(4, 0.3)))
+    np.testing.assert_allclose(per, flat, rtol=1e-12)
+
+
+def test_no_recompile_for_same_shapes(drill):
+    c, n, com = drill["contacts"][:16], drill["normals"][:16], drill["com"]
+    ferrari_canny(c, n, com, mu=0.3).block_until_ready()
+    before = _quality_flat._cache_size()
+    ferrari_canny(c + 1e-3, n, com + 1e-3, mu=0.35).block_until_ready()
+    ferrari_canny(c[:12], n[:12], com, mu=0.3).block_until_ready()  # pads to 16 as well
+    assert _quality_flat._cache_size() == before
+
+
+def test_gradient_matches_finite_differences(banana):
+    """Envelope-theorem gradient vs central differences of the solver and of the CPU reference."""
+    k = 0
+    c, n, com = banana["contacts"][k], banana["normals"][k], banana["com"]
+    grad = np.asarray(jax.grad(lambda p: ferrari_canny(p, n, com, mu=0.3))(jnp.asarray(c)))
+    assert np.all(np.isfinite(grad)) and np.linalg.norm(grad) > 0
+    step = 1e-6
+    basis = np.eye(9).reshape(9, 3, 3)
+    plus = np.asarray(ferrari_canny(c + step * basis, np.broadcast_to(n, (9, 3, 3)), com, mu=0.3))
+    minus = np.asarray(ferrari_canny(c - step * basis, np.broadcast_to(n, (9, 3, 3)), com, mu=0.3))
+    fd = ((plus - minus) / (2 * step)).reshape(3, 3)
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+    # Two coordinates against the independent CPU reference.
+    for i, j in [(0, 0), (2, 1)]:
+        e = np.zeros((3, 3))
+        e[i, j] = step
+        up = certified_q(c + e, n, com, mu=0.3, tol=1e-9).upper
+        down = certified_q(c - e, n, com, mu=0.3, tol=1e-9).upper
+        assert abs((up - down) / (2 * step) - grad[i, j]) <= 1e-3 * np.abs(grad).max()
+
+
+def test_gradient_under_jit_and_vmap(drill):
+    c, n, com = drill["contacts"][:16], drill["normals"][:16], drill["com"]
+
+    def q_one(p, nn):
+        return ferrari_canny(p, nn, com, mu=0.3)
+
+    g_vmap = jax.jit(jax.vmap(jax.grad(q_one)))(jnp.asarray(c), jnp.asarray(n))
+    g_sum = jax.grad(lambda p: jnp.sum(ferrari_canny(p, n, com, mu=0.3)))(jnp.asarray(c))
+    np.testing.assert_allclose(np.asarray(g_vmap), np.asarray(g_sum), rtol=1e-7, atol=1e-12)
+    g_com = jax.grad(lambda x: jnp.sum(ferrari_canny(c, n, x, mu=0.3)))(jnp.asarray(com))
+    assert np.all(np.isfinite(np.asarray(g_com)))
+
+
+def test_degenerate_inputs_are_finite():
+    """Duplicate, coplanar and two-contact grasps: correct values, finite values and gradients."""
+    p = np.array([[0.05, 0, 0], [-0.05, 0, 0], [0, 0.05, 0], [0, 0.05, 0]])
+    nrm = -p / np.linalg.norm(p, axis=1, keepdims=True)
+    cases = [
+        (np.repeat(p[:1], 4, axis=0), np.repeat(nrm[:1], 4, axis=0)),  # one point, four times
+        (p, nrm),  # coplanar, with a duplicate
+        (p[:2].copy(), nrm[:2].copy()),  # two antipodal contacts
+    ]
+    for pts, nn in cases:
+        val, grad = jax.value_and_grad(lambda x, nn=nn: ferrari_canny(x, nn, np.zeros(3), mu=0.5))(
+            jnp.asarray(pts)
+        )
+        assert np.isfinite(float(val)) and np.all(np.isfinite(np.asarray(grad)))
+    # Two contacts can never resist a torque about the line through them.
+    assert float(ferrari_canny(p[:2], nrm[:2], np.zeros(3), mu=0.5)) == 0.0
+
+
+def test_soft_fingers_against_reference(banana):
+    c, n, com = banana["contacts"][:2], banana["normals"][:2], banana["com"]
+    hard = np.asarray(ferrari_canny(c, n, com, mu=0.3))
+    soft = np.asarray(ferrari_canny(c, n, com, mu=0.3, contact_model="soft", torsion=0.01))
+    assert np.all(soft >= hard * (1 - 1e-9))
+    lo, up = certified_q(c, n, com, mu=0.3, torsion=0.01, tol=1e-6)
+    assert np.all(soft >= lo * (1 - 1e-9)) and np.all(soft <= up * (1 + 1e-5))
+
+
+def test_direction_attains_q(drill):
+    c, n, com = drill["contacts"][:16], drill["normals"][:16], drill["com"]
+    res = quality(c, n, com, mu=0.3)
+    from jaxgws.grasp import make_grasp
+
+    g = make_grasp(c, n, com, mu=0.3)
+    h = jax.vmap(support_value)(res.direction, g)
+    np.testing.assert_allclose(np.asarray(h), np.asarray(res.q), rtol=1e-12)
+
+
+def test_float32_runs(drill):
+    """float32 cannot resolve small Q exactly (a_i's terms cancel) but stays finite and close."""
+    c = drill["contacts"][:16].astype(np.float32)
+    n = drill["normals"][:16].astype(np.float32)
+    q = np.asarray(ferrari_canny(c, n, drill["com"].astype(np.float32), mu=np.float32(0.3)))
+    assert q.dtype == np.float32 and np.all(np.isfinite(q))
+    rel = np.abs(q - drill["q_upper"][:16]) / drill["q_upper"][:16]
+    assert np.median(rel) < 1e-2
+
+
+BAD = [
+    (dict(contacts=np.zeros((4, 2))), "contacts"),
+    (dict(contacts=np.zeros((1, 3))), "at least 2"),
+    (dict(normals=np.zeros((4, 3))), "zero-length normal"),
+    (dict(normals=np.ones((3, 3))), "normals"),
+    (dict(com=np.zeros(2)), "com"),
+    (dict(mu=0.0), "mu"),
+    (dict(mu=-1.0), "mu"),
+    (dict(torque_scale=-1.0), "torque_scale"),
+    (dict(norm="l2"), "norm"),
+    (dict(contact_model="sticky"), "contact_model"),
+    (dict(method="hull"), "method"),
+    (dict(torsion=0.1), "torsion"),
+    (dict(contacts=np.full((4, 3), np.nan)), "NaN"),
+    (dict(com=np.array([0.0, np.inf, 0.0])), "NaN or inf"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), BAD)
+def test_bad_input_raises(change, message):
+    args = dict(
+        contacts=np.eye(4, 3),
+        normals=-np.eye(4, 3) + 0.1,
+        com=np.zeros(3),
+        mu=0.3,
+    )
+    args.update(change)
+    with pytest.raises(ValueError, match=message):
+        ferrari_canny(args.pop("contacts"), args.pop("normals"), args.pop("com"), **args)
+
+
+def test_wrong_types_raise():
+    with pytest.raises(TypeError, match="contacts"):
+        ferrari_canny("points", np.ones((3, 3)), np.zeros(3), mu=0.3)
+    with pytest.raises(TypeError, match="normals"):
+        ferrari_canny(np.ones((3, 3)), np.ones((3, 3), bool), np.zeros(3), mu=0.3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    shape=st.lists(st.integers(0, 4), min_size=1, max_size=4),
+    nan_at=st.one_of(st.none(), st.integers(0, 2)),
+)
+def test_hypothesis_bad_shapes_and_values(shape, nan_at):
+    """Any malformed shape or a NaN anywhere gives a ValueError before any solve."""
+    shape = tuple(shape)
+    valid = len(shape) >= 2 and shape[-1] == 3 and shape[-2] >= 2 and all(s > 0 for s in shape)
+    contacts = np.ones(shape)
+    normals = np.ones(shape)
+    com = np.zeros(3)
+    if nan_at is not None and contacts.size:
+        [contacts, normals, com][nan_at].flat[0] = np.nan
+    elif valid:
+        return  # a valid grasp: nothing to reject
+    with pytest.raises(ValueError):
+        ferrari_canny(contacts, normals, com, mu=0.3)
