@@ -729,7 +729,7 @@ def run_sample(args: argparse.Namespace) -> int:
 def _configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--object", default="011_banana", help="bundled object id or mesh file")
     p.add_argument("--contacts", type=int, default=3)
-    p.add_argument("--count", type=int, default=2000)
+    p.add_argument("--count", type=int, default=512)
     p.add_argument("--mu", type=float, default=DEFAULT_MU)
     p.add_argument(
         "--method", choices=("uniform", "antipodal"), default="antipodal", help="sampler"
