@@ -24,11 +24,16 @@ These run Python loops over grasps and a 6-D Qhull per refinement step: they are
 never the product path.
 
 Accuracy of the certified bracket. ``upper`` is ``h(u)`` evaluated in float64 (exact to ~1e-16
-relative). ``lower`` comes from Qhull's facet planes, which hold to Qhull's roundoff, about 1e-12
-in absolute terms for these wrench spaces (diameter ~1): a relative gap of 1e-8 is reached on the
-YCB sets, 1e-10 only on the larger Q (>~ 3e-3), not on banana's Q ~ 1e-4. When Qhull's roundoff stops progress the solver
-returns the bracket it has with ``converged=False`` instead of raising. Q below
-``1e-12 x`` the wrench-space radius is indistinguishable from roundoff and is reported as 0.
+relative). ``lower`` does not take Qhull's facet offsets on trust: for each facet it is the smallest
+``u_f . v`` over the facet's vertices ``v`` (support points, in wrench coordinates, float64), minus a
+margin of ``1e-14 x`` the wrench-space radius for the roundoff of the support points and of that dot
+product (see :meth:`_InnerHull.facets`); it is rigorous up to that roundoff as long as Qhull's facets
+form a closed surface around the origin (Qhull's output, merged or not). The support points lie in
+``W`` to roundoff, also where ``|v_t| << |v|`` (see :func:`_contact_support`). A relative gap of
+1e-8 is reached on the YCB sets, 1e-10 only on the larger Q (>~ 3e-3), not on banana's Q ~ 1e-4.
+When Qhull's roundoff stops progress the solver returns the bracket it has with
+``converged=False`` instead of raising. Q below ``1e-12 x`` the wrench-space radius is
+indistinguishable from roundoff and is reported as 0.
 """
 
 from __future__ import annotations
@@ -129,6 +134,11 @@ def _contact_support(u: np.ndarray, c: _Contacts) -> tuple[np.ndarray, np.ndarra
     v = np.einsum("nji,kj->kni", c.gen, u)  # force direction seen by each contact
     vn = np.einsum("kni,ni->kn", v, c.normals)
     vt = v - vn[..., None] * c.normals
+    # Project twice: near a minimiser ``|v_t| << |v|`` and one pass leaves a normal component of
+    # roundoff size, ~1e-16 |v|, which the normalisation below blows up to ~1e-7: the "support
+    # point" then has a normal force 1 + 1e-7 and lies OUTSIDE the cone (and W), and the inner
+    # polytope built from it is no longer inner. After the second pass ``d . n_i`` is ~1e-16.
+    vt = vt - np.einsum("kni,ni->kn", vt, c.normals)[..., None] * c.normals
     spin = u @ c.twist.T  # lam (u_t . n_i)
     tang = np.concatenate([c.mu * vt, (c.torsion * spin)[..., None]], axis=-1)
     size = np.sqrt(np.sum(tang * tang, axis=-1))
@@ -234,59 +244,86 @@ _N_START = 24  # random initial directions, besides the 12 axis directions
 _PER_STEP = 8  # nearest facets whose support points are added per step
 _STALL = 6  # steps without progress before giving up on a tighter bracket
 _ZERO = 1e-12  # Q below this times the wrench-space radius is roundoff: reported as 0
+# Safety margin of the lower bound, times the wrench-space radius (~45 ulps): covers the roundoff
+# of a support point (a few flops per contact, ~1e-16 x radius) and of the facet distance (a 6-term
+# dot product). 1e-12 would be too coarse: banana's Q ~ 1e-4 with radius ~ 3 needs absolute
+# precision ~1e-12 for the relative gap 1e-8.
+_MARGIN = 1e-14
 
 
 class _InnerHull:
-    """Incremental Qhull of support points, rebuilt from scratch when Qhull gives up.
+    """Qhull of support points, rebuilt from scratch at every step (never incremental).
 
-    Points are stored as given (wrench coordinates); Qhull sees them scaled (torque axes weighted
-    to the force scale) and shrunk toward the origin by random factors in ``[1 - eps, 1]``.
-    Shrinking keeps every point inside ``W`` (``0`` is in ``W``, ``W`` is convex), so the hull stays
-    an inner polytope, and it breaks the exact coplanarity of support points on ``W``'s flat faces
-    (disks, generator segments), on which incremental 6-D Qhull fails. The lower bound loses at
-    most a relative ``eps``.
+    ``ConvexHull(..., incremental=True).add_points`` can make Qhull abort the whole process (exit
+    status 7, no Python exception) on these nearly degenerate 6-D point sets, so every step builds a
+    fresh hull, whose failures are catchable ``QhullError``. The point set stays small: only the
+    vertices of the current hull are kept, plus the new points.
+
+    Points are stored as given (wrench coordinates, ``raw``) and shrunk toward the origin by random
+    factors in ``[1 - eps, 1]`` (``pts``, still wrench coordinates); Qhull sees ``pts`` scaled
+    (torque axes weighted to the force scale). Shrinking keeps every point inside ``W`` (``0`` is in
+    ``W``, ``W`` is convex), so the hull stays an inner polytope, and it breaks the exact coplanarity
+    of support points on ``W``'s flat faces (disks, generator segments), on which 6-D Qhull fails.
+    The lower bound loses at most a relative ``eps``.
     """
 
     def __init__(self, points: np.ndarray, scale: np.ndarray, eps: float, rng) -> None:
         self.scale, self.eps, self.rng = scale, eps, rng
-        self.points = points
+        self.raw = points
+        self.pts = self._shrunk(points, eps)
         self.hull: ConvexHull | None = None
-        self.rebuild()
+        self._build()
 
     def _shrunk(self, p: np.ndarray, eps: float) -> np.ndarray:
-        return p * (1.0 - eps * self.rng.random((p.shape[0], 1))) * self.scale
+        return p * (1.0 - eps * self.rng.random((p.shape[0], 1)))
 
-    def rebuild(self) -> None:
-        for attempt in range(4):  # fresh random shrink, larger each time
+    def _build(self) -> None:
+        for attempt in range(4):  # on failure: a fresh random shrink, larger each time
             try:
-                self.hull = ConvexHull(
-                    self._shrunk(self.points, self.eps * 10.0**attempt), incremental=True
-                )
+                self.hull = ConvexHull(self.pts * self.scale)
                 return
             except QhullError:
-                continue
+                self.pts = self._shrunk(self.raw, self.eps * 10.0 ** (attempt + 1))
         self.hull = None
 
-    def add(self, p: np.ndarray) -> None:
-        self.points = np.concatenate([self.points, p])
-        try:
-            self.hull.add_points(self._shrunk(p, self.eps))
-        except QhullError:
-            self.rebuild()
+    def rebuild(self) -> None:
+        """Hull of a fresh random shrink of the same points (changes Qhull's merges)."""
+        self.pts = self._shrunk(self.raw, self.eps)
+        self._build()
 
-    def facets(self) -> tuple[np.ndarray, np.ndarray]:
-        """Unit outward normals ``(f, 6)`` and origin distances ``(f,)`` in wrench coordinates."""
+    def add(self, p: np.ndarray) -> None:
+        keep = np.sort(self.hull.vertices)  # the other points are inside: they cut nothing off
+        self.raw = np.concatenate([self.raw[keep], p])
+        self.pts = np.concatenate([self.pts[keep], self._shrunk(p, self.eps)])
+        self._build()
+
+    def facets(self, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """Unit outward normals ``u_f`` ``(f, 6)`` and certified distances ``(f,)``, wrench coordinates.
+
+        Qhull's plane ``a . (D w) + b = 0`` is ``(D a) . w + b = 0`` in wrench coordinates: the unit
+        normal is ``D a / |D a|``. Its offset, though, is not used: it holds only to Qhull's
+        roundoff (and a merged facet's plane need not pass through its vertices). Instead the
+        distance of facet ``f`` is ``min_j u_f . v_j - margin`` over its (shrunk, unscaled) vertices
+        ``v_j``, in float64. This is a lower bound whatever the normal: a ray from the origin through
+        the facet meets it at a point ``y`` (a convex combination of the ``v_j``) with
+        ``|y| >= u_f . y >= min_j u_f . v_j``, and, when every such bound is positive, the cones
+        ``conv(0, facet)`` cover a ball around the origin (Qhull's facets form a closed surface
+        around it) and lie in the polytope (all vertices and 0 are in it). ``margin`` absorbs the
+        roundoff of the support points and of these dot products.
+        """
         eq = self.hull.equations
-        nw = eq[:, :6] * self.scale  # a . (D w) + b = (D a) . w + b
-        length = np.linalg.norm(nw, axis=1)
-        return nw / length[:, None], -eq[:, 6] / length
+        nw = eq[:, :6] * self.scale
+        nw /= np.linalg.norm(nw, axis=1)[:, None]
+        vert = self.pts[self.hull.simplices]  # (f, 6, 6): Qhull's output is triangulated ('Qt')
+        dist = np.min(np.einsum("fjk,fk->fj", vert, nw), axis=1) - margin
+        return nw, dist
 
     def novel(self, p: np.ndarray, tiny: float) -> np.ndarray:
         """``(k,)`` mask of points farther than ``tiny`` (scaled) from the stored ones and each other.
 
         Near-duplicates add nothing and make Qhull fail (duplicate ridges).
         """
-        y, old = p * self.scale, self.points * self.scale
+        y, old = p * self.scale, self.raw * self.scale
         far = np.min(np.linalg.norm(y[:, None] - old[None], axis=-1), axis=1) > tiny
         pair = np.linalg.norm(y[:, None] - y[None], axis=-1) <= tiny
         return far & ~np.any(np.triu(pair, 1), axis=0)
@@ -314,7 +351,7 @@ def _solve(c: _Contacts, lam: float, tol: float, max_iter: int, seed: int) -> Ce
     for it in range(1, max_iter + 1):
         if inner.hull is None:  # Qhull failed for good: keep what is proved
             return CertifiedSolution(lower, upper, u_best, it, False)
-        normal, dist = inner.facets()
+        normal, dist = inner.facets(_MARGIN * radius)
         order = np.argsort(dist)[:_PER_STEP]
         u, dist = normal[order], dist[order]
         hval, new = _support(u, c)
@@ -329,7 +366,8 @@ def _solve(c: _Contacts, lam: float, tol: float, max_iter: int, seed: int) -> Ce
             upper, u_best, progress = float(hval[j]), u[j], True
         if upper <= _ZERO * radius:
             return zero._replace(direction=u_best, iterations=it)
-        # Qhull's roundoff can put the lower bound a hair above the (exact) upper one.
+        # Both bounds are rigorous (up to roundoff), so this only guards against lower > upper by
+        # a few ulps.
         lower = min(lower, upper)
         if lower > 0.0 and upper - lower <= tol * upper:
             return CertifiedSolution(lower, upper, u_best, it, True)

@@ -1,5 +1,12 @@
 """CPU references: certified inner-polytope Q and the seed paper's Qhull-m baseline."""
 
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -106,6 +113,120 @@ def test_certified_batch_shape_matches_loop(certified_sets):
     one = certified_q(d["contacts"][2], d["normals"][2], d["com"], mu=0.3, tol=1e-6)
     assert one.lower.shape == () and one.upper.shape == ()
     assert res.lower[1, 0] == one.lower and res.upper[1, 0] == one.upper
+
+
+# ------------------------------------------------------------------------------------------------
+# Regressions (banana, mu = 0.3, x64; grasps stored at full precision).
+
+# sample_grasps(load_mesh("011_banana"), 3, 200, "uniform", seed=0), grasp 121: not force closure.
+# Incremental Qhull (ConvexHull(incremental=True).add_points) aborted the whole process on it
+# (exit status 7, no traceback) while refining the inner polytope. Lists: the subprocess gets them
+# as literals.
+_CRASH = dict(
+    contacts=[
+        [-0.006720293124778596, -0.05469278389408984, 0.016593509112874567],
+        [-0.03747994709605218, -0.06180563563937088, 0.023863604974044213],
+        [-0.038096328078239164, -0.05149394299302949, 0.0074875024785070205],
+    ],
+    normals=[
+        [-0.9996032037805201, -0.007821969125045385, 0.027060151343385772],
+        [0.86119021280549, 0.23262664631411653, -0.4519250610363203],
+        [0.8359155812669388, 0.08134479682351972, 0.5427966147876165],
+    ],
+    com=[-0.004306629742288726, 0.006047687340226791, 0.016531559930053785],
+)
+
+# sample_grasps(load_mesh("011_banana"), 3, 128, method="antipodal", seed=0), grasp 72, and the
+# direction jaxgws.quality returned for it: h(_KINK_U) = 0.004088923929232129 is an upper bound on
+# Q, and the certified lower bound used to be 0.0040889240620 (3e-8 relative above it). At this
+# minimiser contact 0 has v_t ~ 1e-10, and the support points of nearby directions had a normal
+# force 1 + 3e-8: they lay outside W, so the "inner" polytope was not inside W.
+_KINK = dict(
+    contacts=[
+        [0.004405615970187338, 0.015121061324185258, 0.018736482472816302],
+        [-0.026190697567169487, 0.03127496130004451, 0.027360551166080122],
+        [-0.020812797144834735, 0.02683736735982577, 0.0022801856477857596],
+    ],
+    normals=[
+        [-0.9130735736967242, 0.3983521693574951, 0.08724791220923461],
+        [0.8122692262386698, -0.3498830188643684, -0.46669109399686276],
+        [0.6115854338745198, -0.2805834845146334, 0.7397541248888997],
+    ],
+    com=[-0.00993610247822554, 0.004072679184523742, 0.017126889230838393],
+)
+_KINK = {k: np.asarray(v) for k, v in _KINK.items()}
+_KINK_U = [
+    -0.0003141719504674486,
+    -0.00049961349099573,
+    -0.01550004957495628,
+    0.8634692879353624,
+    -0.44045356312875555,
+    0.24531785027816574,
+]
+
+
+def test_certified_does_not_abort_the_process():
+    """Run in a subprocess: a Qhull abort kills the interpreter, which must fail this test only."""
+    code = textwrap.dedent(
+        f"""
+        import json
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import numpy as np
+        from jaxgws.reference import _prepare, _support, certified_solve
+        from jaxgws.grasp import make_grasp
+        case = {{k: np.asarray(v) for k, v in {_CRASH!r}.items()}}
+        s = certified_solve(case["contacts"], case["normals"], case["com"], mu=0.3, tol=1e-6)
+        g = make_grasp(case["contacts"], case["normals"], case["com"], mu=0.3)
+        c = _prepare(*[np.asarray(x, dtype=np.float64) for x in g], "linf")
+        h = float(_support(np.asarray(s.direction)[None], c)[0][0])
+        print(json.dumps(dict(lower=s.lower, upper=s.upper, converged=s.converged, h=h)))
+        """
+    )
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+    run = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=root, env=env
+    )
+    assert run.returncode == 0, f"exit status {run.returncode}\n{run.stderr[-2000:]}"
+    res = json.loads(run.stdout.strip().splitlines()[-1])
+    # Not force closure, proved by a unit direction every contact pushes against (h = 0).
+    assert res == dict(lower=0.0, upper=0.0, converged=True, h=0.0)
+
+
+def test_support_points_stay_in_the_cones_near_a_kink():
+    """Support points of directions where ``|v_t| << |v|`` lie in W to roundoff.
+
+    The tangential part of ``v`` was projected once, leaving a normal component ~1e-16 |v| that the
+    normalisation turned into a normal force ``1 + 3e-8`` at ``|v_t| ~ 1e-10``.
+    """
+    g = make_grasp(_KINK["contacts"], _KINK["normals"], _KINK["com"], mu=0.3)
+    c = _prepare(*[np.asarray(x, dtype=np.float64) for x in g], "linf")
+    u0 = np.asarray(_KINK_U)
+    rng = np.random.default_rng(0)
+    du = rng.standard_normal((200, 6)) * np.logspace(-13, -7, 200)[:, None]
+    u = (u0 + du) / np.linalg.norm(u0 + du, axis=1, keepdims=True)
+    a, w = _contact_support(u, c)
+    force = w[..., :3]  # gen = [I; skew(r)]: the first three coordinates are the contact force
+    fn = np.einsum("kni,ni->kn", force, c.normals)
+    ft = np.linalg.norm(force - fn[..., None] * c.normals, axis=-1)
+    assert np.min(np.abs(np.linalg.norm(u - u0, axis=1))) < 1e-12
+    np.testing.assert_allclose(fn, 1.0, rtol=0, atol=1e-14)
+    assert np.all(ft <= 0.3 * (1 + 1e-14))
+    # ... so they stay below the support function of every other direction, u0 included.
+    h0, _ = _support(u0[None], c)
+    _, points = _support(u, c)
+    assert np.all(points @ u0 <= h0[0] + 1e-16)
+
+
+def test_certified_lower_bound_below_a_known_upper_bound():
+    g = make_grasp(_KINK["contacts"], _KINK["normals"], _KINK["com"], mu=0.3)
+    h = float(support_value(jnp.asarray(_KINK_U), g, "linf"))
+    np.testing.assert_allclose(h, 0.004088923929232129, rtol=1e-14)
+    sol = certified_solve(_KINK["contacts"], _KINK["normals"], _KINK["com"], mu=0.3, tol=1e-8)
+    assert sol.converged and sol.upper - sol.lower <= 1e-8 * sol.upper
+    assert 0 < sol.lower <= h <= sol.upper * (1 + 1e-8)
 
 
 # ------------------------------------------------------------------------------------------------
