@@ -1,0 +1,523 @@
+"""Accuracy and speed of the exact Ferrari–Canny solver on random YCB grasps.
+
+Protocol: contacts drawn uniformly on the mesh surface (``sampling.sample_grasps``, face normals,
+inward), mu = 0.3, torque_scale = 1, L-inf, centre of mass = mean of the mesh vertices (as the
+certified sets in ``tests/data``); 3 contacts on the banana, 4 on the power drill, 5 on the bleach
+cleanser. Candidates are drawn in batches of ``--batch`` grasps and scored with
+``quality.ferrari_canny``; the first batch is the throughput batch.
+
+Per object:
+
+- accuracy against ``reference.certified_solve`` (tol 1e-8; the same solve as ``certified_q``):
+  the first ``--accuracy-grasps`` candidates with exact Q > 0, each confirmed force closure by the
+  certified upper bound > 0, relative error ``(q - upper) / upper`` (q below the certified lower
+  bound would be a solver bug: the min is printed too); and the first ``--nonfc-grasps``
+  candidates with exact Q = 0 from the same draw, certified too: a certified Q > 0 among them is a
+  force-closure grasp the solver missed. Non-FC grasps (certified Q = 0) are counted with exact
+  q == 0.0 exactly.
+- throughput of ``ferrari_canny`` on the ``--batch`` candidates (FC or not) after compilation:
+  median of ``--repeats`` timings; compile time = first call minus that median.
+- per-grasp time ratios: certified (median over the accuracy grasps) and Qhull-8 L-inf
+  (``reference.qhull_q``, median over ``--qhull-grasps`` of the accuracy grasps) against the exact
+  solver's batched per-grasp time.
+- ``--float32``: the same accuracy grasps and throughput batch in float32.
+
+Grasps off by more than 1e-3 (or wrongly 0 / wrongly > 0) are saved to
+``/tmp/exactq_failures.npz``.
+
+Usage: ``python benchmarks/exact_q.py`` (defaults, ~10+ min on 2 cores), ``--quick`` (smoke run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import datetime
+import multiprocessing
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxgws  # noqa: E402
+from jaxgws import reference  # noqa: E402
+from jaxgws.mesh import load_mesh  # noqa: E402
+from jaxgws.quality import ferrari_canny  # noqa: E402
+from jaxgws.sampling import sample_grasps  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+OUT = ROOT / "benchmarks" / "results" / "exact_q.md"
+FAILURES = pathlib.Path("/tmp/exactq_failures.npz")
+MU = 0.3
+TORQUE_SCALE = 1.0
+TOL = 1e-8
+CONTACTS = {"011_banana": 3, "035_power_drill": 4, "021_bleach_cleanser": 5}
+MAX_BATCHES = 40  # candidate batches drawn at most per object while looking for FC grasps
+
+TARGETS = (
+    "median relative error <= 1e-6; 99.5% within 1e-3; none beyond 1e-2; non-FC exactly 0; "
+    ">= 5,000 grasps/s for 4 contacts in float64; >= 1000x faster per grasp than certified_q"
+)
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--objects", default=",".join(CONTACTS), help="comma-separated YCB ids")
+    p.add_argument("--accuracy-grasps", type=int, default=100)
+    p.add_argument("--nonfc-grasps", type=int, default=300, help="non-FC candidates certified")
+    p.add_argument("--batch", type=int, default=4096)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--qhull-grasps", type=int, default=5)
+    p.add_argument("--skip-qhull-n5", action="store_true", help="no Qhull-8 for 5 contacts")
+    p.add_argument("--float32", action="store_true", help="also report float32")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="small sizes for a smoke run")
+    p.add_argument("--out", default=str(OUT), help="Markdown result file")
+    p.add_argument("--note", default="", help="free text added to the result file")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.accuracy_grasps = min(a.accuracy_grasps, 8)
+        a.nonfc_grasps = min(a.nonfc_grasps, 20)
+        a.batch = min(a.batch, 256)
+        a.repeats = min(a.repeats, 2)
+        a.qhull_grasps = min(a.qhull_grasps, 1)
+        a.skip_qhull_n5 = True
+    a.objects = [o.strip() for o in a.objects.split(",") if o.strip()]
+    for o in a.objects:
+        if o not in CONTACTS:
+            p.error(f"unknown object {o!r}; choose from {', '.join(CONTACTS)}")
+    return a
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        nproc = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        nproc = str(os.cpu_count())
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "nproc": nproc,
+        "cpu": cpu,
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "python": platform.python_version(),
+        "load": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+        "package": str(pathlib.Path(jaxgws.__file__).parent),
+    }
+
+
+def exact(contacts, normals, com, dtype):
+    """Exact Q as a NumPy array, computed in ``dtype`` (blocks until done)."""
+    q = ferrari_canny(
+        jnp.asarray(contacts, dtype),
+        jnp.asarray(normals, dtype),
+        jnp.asarray(com, dtype),
+        mu=jnp.asarray(MU, dtype),
+        torque_scale=jnp.asarray(TORQUE_SCALE, dtype),
+    )
+    return np.asarray(jax.block_until_ready(q)).astype(np.float64)
+
+
+def throughput(contacts, normals, com, dtype, repeats):
+    """(first-call seconds, median seconds, q) of one batched call."""
+    t0 = time.perf_counter()
+    q = exact(contacts, normals, com, dtype)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        exact(contacts, normals, com, dtype)
+        times.append(time.perf_counter() - t0)
+    return first, float(np.median(times)), q
+
+
+def _certify_one(contacts, normals, com):
+    """Worker: (lower, upper, converged, seconds) of ``certified_solve`` for one grasp."""
+    t0 = time.perf_counter()
+    s = reference.certified_solve(contacts, normals, com, mu=MU, torque_scale=TORQUE_SCALE, tol=TOL)
+    return s.lower, s.upper, s.converged, time.perf_counter() - t0
+
+
+def _qhull_one(contacts, normals, com):
+    """Worker: (Qhull-8 L-inf Q, seconds) for one grasp."""
+    t0 = time.perf_counter()
+    q = reference.qhull_q(
+        contacts, normals, com, mu=MU, m=8, norm="linf", torque_scale=TORQUE_SCALE
+    )
+    return float(q), time.perf_counter() - t0
+
+
+class Worker:
+    """The CPU references in a separate (spawned) process.
+
+    Qhull can end the whole process (exit status 7, no Python exception) inside an incremental
+    ``ConvexHull.add_points``: such a grasp is reported as crashed (None) and the worker restarted.
+    Times are measured inside the worker, so they exclude the inter-process overhead.
+    """
+
+    def __init__(self):
+        self.ctx = multiprocessing.get_context("spawn")
+        self.pool = None
+
+    def call(self, fn, *args):
+        if self.pool is None:
+            self.pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=self.ctx)
+        try:
+            return self.pool.submit(fn, *args).result()
+        except concurrent.futures.process.BrokenProcessPool:
+            self.pool.shutdown(wait=False)
+            self.pool = None
+            return None
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+def rel_stats(q, lower, upper):
+    rel = (q - upper) / upper
+    below = q < lower * (1 - 1e-12)
+    return {
+        "n": len(q),
+        "median": float(np.median(np.abs(rel))) if len(q) else np.nan,
+        "p99": float(np.percentile(np.abs(rel), 99)) if len(q) else np.nan,
+        "max": float(np.max(rel)) if len(q) else np.nan,
+        "min": float(np.min(rel)) if len(q) else np.nan,
+        "below_lower": int(np.sum(below)),
+        "gt1e3": int(np.sum(np.abs(rel) > 1e-3)),
+        "gt1e2": int(np.sum(np.abs(rel) > 1e-2)),
+        "within1e3": float(np.mean(np.abs(rel) <= 1e-3)) if len(q) else np.nan,
+        "rel": rel,
+    }
+
+
+def run_object(name, args, failures, worker):
+    n = CONTACTS[name]
+    mesh = load_mesh(name, com="points")
+    com = mesh.vertices.mean(axis=0)
+    rng = np.random.default_rng([args.seed, n])
+    print(f"\n== {name} ({n} contacts), com = {np.round(com, 5)} ==", flush=True)
+
+    # Throughput batch (first candidate batch), float64.
+    g = sample_grasps(mesh, n, args.batch, method="uniform", seed=rng)
+    first, med, q = throughput(g.contacts, g.normals, com, jnp.float64, args.repeats)
+    res = {"name": name, "n": n, "batch": args.batch, "first": first, "median": med}
+    res["rate"] = args.batch / med
+    print(
+        f"float64 batch {args.batch}: first call {first:.2f} s, median {med:.3f} s, "
+        f"{res['rate']:.0f} grasps/s",
+        flush=True,
+    )
+    if args.float32:
+        f32 = throughput(g.contacts, g.normals, com, jnp.float32, args.repeats)
+        res["f32_first"], res["f32_median"] = f32[0], f32[1]
+        res["f32_rate"] = args.batch / f32[1]
+        print(
+            f"float32 batch {args.batch}: first call {f32[0]:.2f} s, median {f32[1]:.3f} s, "
+            f"{res['f32_rate']:.0f} grasps/s",
+            flush=True,
+        )
+
+    # Candidate pool: more batches until enough exact-FC grasps.
+    cs, ns, qs = [g.contacts], [g.normals], [q]
+    drawn = 1
+    while sum(int(np.sum(x > 0)) for x in qs) < args.accuracy_grasps and drawn < MAX_BATCHES:
+        g = sample_grasps(mesh, n, args.batch, method="uniform", seed=rng)
+        cs.append(g.contacts)
+        ns.append(g.normals)
+        qs.append(exact(g.contacts, g.normals, com, jnp.float64))
+        drawn += 1
+    contacts, normals, q = np.concatenate(cs), np.concatenate(ns), np.concatenate(qs)
+    fc_idx = np.flatnonzero(q > 0)[: args.accuracy_grasps]
+    end = fc_idx[-1] + 1 if len(fc_idx) else len(q)
+    zero_idx = np.flatnonzero(q[:end] == 0)[: args.nonfc_grasps]
+    res["drawn"] = len(q)
+    res["fc_fraction"] = float(np.mean(q > 0))
+    print(
+        f"{len(q)} candidates, {res['fc_fraction']:.2%} exact FC; certifying {len(fc_idx)} "
+        f"exact-FC + {len(zero_idx)} exact-zero grasps",
+        flush=True,
+    )
+
+    # Certified reference, one grasp at a time, timed.
+    def certify(idx):
+        out = []
+        for k, i in enumerate(idx):
+            r = worker.call(_certify_one, contacts[i], normals[i], com)
+            out.append((np.nan, np.nan, False, np.nan, False) if r is None else (*r, True))
+            if r is None:
+                print(f"  certified_solve crashed the process on candidate {i}", flush=True)
+            if (k + 1) % 25 == 0:
+                print(f"  certified {k + 1}/{len(idx)}", flush=True)
+        lo, hi, conv, t, ok = (np.array([r[j] for r in out]) for j in range(5))
+        return lo, hi, t, conv.astype(bool), ok.astype(bool)
+
+    lo_fc, hi_fc, t_fc, conv_fc, ok_fc = certify(fc_idx)
+    lo_z, hi_z, t_z, _, ok_z = certify(zero_idx)
+    crashed = np.concatenate([fc_idx[~ok_fc], zero_idx[~ok_z]]).astype(np.int64)
+    res["crashed"] = len(crashed)
+    fc_idx, lo_fc, hi_fc, t_fc, conv_fc = (x[ok_fc] for x in (fc_idx, lo_fc, hi_fc, t_fc, conv_fc))
+    zero_idx, lo_z, hi_z, t_z = (x[ok_z] for x in (zero_idx, lo_z, hi_z, t_z))
+    confirmed = hi_fc > 0
+    res["false_fc"] = int(np.sum(~confirmed))  # exact Q > 0, certified 0
+    res["missed_fc"] = int(np.sum(hi_z > 0))  # exact Q = 0, certified > 0
+    res["unconverged"] = int(np.sum(~conv_fc[confirmed]))
+    sel = fc_idx[confirmed]
+    st = rel_stats(q[sel], lo_fc[confirmed], hi_fc[confirmed])
+    res["acc"] = st
+    res["gap_max"] = (
+        float(np.max((hi_fc - lo_fc)[confirmed] / hi_fc[confirmed])) if len(sel) else np.nan
+    )
+    res["q_range"] = (
+        (float(np.min(hi_fc[confirmed])), float(np.max(hi_fc[confirmed])))
+        if len(sel)
+        else (np.nan, np.nan)
+    )
+    # Non-FC grasps of the draw (certified Q = 0): FC-false-positives included, as they are non-FC.
+    nonfc_q = np.concatenate([q[zero_idx][hi_z == 0], q[fc_idx][~confirmed]])
+    res["nonfc_total"] = len(nonfc_q)
+    res["nonfc_zero"] = int(np.sum(nonfc_q == 0.0))
+    res["cert_time"] = float(np.median(t_fc[confirmed])) if len(sel) else np.nan
+    res["cert_time_nonfc"] = float(np.median(t_z)) if len(t_z) else np.nan
+    per_grasp = med / args.batch
+    res["per_grasp"] = per_grasp
+    res["cert_ratio"] = res["cert_time"] / per_grasp
+    print(
+        f"accuracy on {st['n']} certified FC grasps: median |rel| {st['median']:.2e}, p99 "
+        f"{st['p99']:.2e}, max {st['max']:.2e}, min {st['min']:.2e}, >1e-3: {st['gt1e3']}, "
+        f">1e-2: {st['gt1e2']}, below lower bound: {st['below_lower']}",
+        flush=True,
+    )
+    print(
+        f"non-FC: {res['nonfc_zero']}/{res['nonfc_total']} exactly 0; exact>0 but certified 0: "
+        f"{res['false_fc']}; exact 0 but certified FC: {res['missed_fc']}",
+        flush=True,
+    )
+
+    bad = np.abs(st["rel"]) > 1e-3
+    idx_bad = np.concatenate([sel[bad], fc_idx[~confirmed], zero_idx[hi_z > 0], crashed])
+    nan = np.full(len(crashed), np.nan)
+    if len(idx_bad):
+        failures.append(
+            {
+                "object": name,
+                "contacts": contacts[idx_bad],
+                "normals": normals[idx_bad],
+                "com": com,
+                "q": q[idx_bad],
+                "lower": np.concatenate(
+                    [lo_fc[confirmed][bad], lo_fc[~confirmed], lo_z[hi_z > 0], nan]
+                ),
+                "upper": np.concatenate(
+                    [hi_fc[confirmed][bad], hi_fc[~confirmed], hi_z[hi_z > 0], nan]
+                ),
+            }
+        )
+
+    if args.float32:
+        q32 = exact(contacts[sel], normals[sel], com, jnp.float32)
+        res["f32_acc"] = rel_stats(q32, lo_fc[confirmed], hi_fc[confirmed])
+        nz = np.concatenate([zero_idx[hi_z == 0], fc_idx[~confirmed]])
+        q32z = exact(contacts[nz], normals[nz], com, jnp.float32) if len(nz) else np.zeros(0)
+        res["f32_nonfc_zero"] = int(np.sum(q32z == 0.0))
+        a = res["f32_acc"]
+        print(
+            f"float32 accuracy: median |rel| {a['median']:.2e}, p99 {a['p99']:.2e}, max "
+            f"{a['max']:.2e}, min {a['min']:.2e}, >1e-3: {a['gt1e3']}, >1e-2: {a['gt1e2']}; "
+            f"non-FC exactly 0: {res['f32_nonfc_zero']}/{len(nz)}",
+            flush=True,
+        )
+
+    # Qhull-8 L-inf baseline on a few of the accuracy grasps.
+    res["qhull_time"] = np.nan
+    res["qhull_k"] = 0
+    if args.qhull_grasps > 0 and not (n >= 5 and args.skip_qhull_n5) and len(sel):
+        k = min(args.qhull_grasps, len(sel))
+        got = [
+            (i, worker.call(_qhull_one, contacts[sel[i]], normals[sel[i]], com)) for i in range(k)
+        ]
+        got = [(i, r) for i, r in got if r is not None]
+        ref = hi_fc[confirmed][[i for i, _ in got]]
+        qh = np.array([r[0] for _, r in got])
+        res["qhull_time"] = float(np.median([r[1] for _, r in got])) if got else np.nan
+        res["qhull_k"] = len(got)
+        res["qhull_rel"] = float(np.median((qh - ref) / ref)) if got else np.nan
+        print(
+            f"Qhull-8 on {k} grasps: median {res['qhull_time']:.2f} s per grasp, median "
+            f"(Qhull-8 - Q)/Q {res['qhull_rel']:.3f}",
+            flush=True,
+        )
+    res["qhull_ratio"] = res["qhull_time"] / per_grasp
+    return res
+
+
+def fmt(x, spec=".2e"):
+    return "n/a" if x is None or (isinstance(x, float) and np.isnan(x)) else format(x, spec)
+
+
+def table(results, args, info) -> str:
+    cols = [f"{r['name']} (n={r['n']})" for r in results]
+    rows = []
+
+    def row(label, vals):
+        rows.append(f"| {label} | " + " | ".join(vals) + " |")
+
+    row(
+        "candidates drawn (FC fraction)",
+        [f"{r['drawn']} ({r['fc_fraction']:.1%})" for r in results],
+    )
+    row(
+        "certified FC grasps (certified Q range)",
+        [f"{r['acc']['n']} ({fmt(r['q_range'][0])} .. {fmt(r['q_range'][1])})" for r in results],
+    )
+    row(
+        "max certified gap (upper-lower)/upper; unconverged",
+        [f"{fmt(r['gap_max'])}; {r['unconverged']}" for r in results],
+    )
+    for prefix, key in (("", "acc"), ("float32 ", "f32_acc")):
+        if key not in results[0]:
+            continue
+        row(f"{prefix}median abs rel. error", [fmt(r[key]["median"]) for r in results])
+        row(f"{prefix}99th pct abs rel. error", [fmt(r[key]["p99"]) for r in results])
+        row(f"{prefix}max rel. error (q - upper)/upper", [fmt(r[key]["max"]) for r in results])
+        row(f"{prefix}min rel. error (< 0: below upper)", [fmt(r[key]["min"]) for r in results])
+        row(f"{prefix}q below certified lower bound", [str(r[key]["below_lower"]) for r in results])
+        row(f"{prefix}within 1e-3", [f"{r[key]['within1e3']:.1%}" for r in results])
+        row(
+            f"{prefix}count > 1e-3 / > 1e-2",
+            [f"{r[key]['gt1e3']} / {r[key]['gt1e2']}" for r in results],
+        )
+    row(
+        "non-FC grasps with q exactly 0 / total",
+        [f"{r['nonfc_zero']}/{r['nonfc_total']}" for r in results],
+    )
+    if "f32_nonfc_zero" in results[0]:
+        row(
+            "float32 non-FC q exactly 0 / total",
+            [f"{r['f32_nonfc_zero']}/{r['nonfc_total']}" for r in results],
+        )
+    row("exact Q > 0 but certified 0 (false FC)", [str(r["false_fc"]) for r in results])
+    row("exact Q = 0 but certified FC (missed FC)", [str(r["missed_fc"]) for r in results])
+    row(f"float64 throughput, batch {args.batch} (grasps/s)", [f"{r['rate']:.0f}" for r in results])
+    row(
+        "float64 batch time median / first call (s)",
+        [f"{r['median']:.2f} / {r['first']:.1f}" for r in results],
+    )
+    row(
+        "float64 compile time ≈ first - median (s)",
+        [f"{r['first'] - r['median']:.1f}" for r in results],
+    )
+    if "f32_rate" in results[0]:
+        row(
+            f"float32 throughput, batch {args.batch} (grasps/s)",
+            [f"{r['f32_rate']:.0f}" for r in results],
+        )
+        row(
+            "float32 compile time ≈ first - median (s)",
+            [f"{r['f32_first'] - r['f32_median']:.1f}" for r in results],
+        )
+    row("exact per grasp, batched (ms)", [f"{r['per_grasp'] * 1e3:.3f}" for r in results])
+    row("certified_q per grasp, median FC (s)", [f"{r['cert_time']:.3f}" for r in results])
+    row(
+        "certified_q per grasp, median non-FC (ms)",
+        [f"{r['cert_time_nonfc'] * 1e3:.1f}" for r in results],
+    )
+    row("speed-up vs certified_q (per grasp)", [f"{r['cert_ratio']:.0f}x" for r in results])
+    row(
+        "Qhull-8 L-inf per grasp, median (s) [grasps]",
+        [f"{fmt(r['qhull_time'], '.2f')} [{r['qhull_k']}]" for r in results],
+    )
+    row("Qhull-8 median (Q8 - Q)/Q", [fmt(r.get("qhull_rel", np.nan), ".3f") for r in results])
+    row(
+        "speed-up vs Qhull-8 (per grasp)",
+        ["n/a" if np.isnan(r["qhull_ratio"]) else f"{r['qhull_ratio']:.0f}x" for r in results],
+    )
+
+    head = "| metric | " + " | ".join(cols) + " |\n|---|" + "---|" * len(cols)
+    lines = [
+        "# Exact Q: accuracy and speed (`benchmarks/exact_q.py`)",
+        "",
+        f"Run: `python benchmarks/exact_q.py {' '.join(sys.argv[1:])}`".rstrip()
+        + f" on {info['date']}.",
+        f"Machine: {info['nproc']} CPUs (`nproc`), {info['cpu']}; JAX {info['jax']} "
+        f"({info['backend']}), Python {info['python']}; load average at start {info['load']}, "
+        f"at end {info['load_end']} (shared, loaded machine: timings are pessimistic). "
+        f"jaxgws imported from `{info['package']}`.",
+        *([f"Note: {args.note}"] if args.note else []),
+        "",
+        f"Protocol: uniform surface contacts, face normals, mu = {MU}, torque_scale = {TORQUE_SCALE}, "
+        f"L-inf, com = mean of mesh vertices, seed {args.seed}; certified reference "
+        f"`certified_solve`/`certified_q` tol {TOL:g}; relative error `(q - upper)/upper`. "
+        "Accuracy grasps: first exact-Q > 0 candidates, confirmed by certified upper > 0; non-FC: "
+        f"first {args.nonfc_grasps} exact-Q = 0 candidates of the same draw with certified Q = 0 "
+        "(plus any false FC).",
+        "",
+        f"Targets (issue): {TARGETS}.",
+        "",
+        head,
+        *rows,
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def save(results, args, info, failures, final):
+    """Write the table (after every object, so a cut-off run keeps what it has) and failures."""
+    info["load_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    text = table(results, args, info)
+    if final:
+        print("\n" + text)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    print(f"wrote {out}", flush=True)
+    if failures:
+        # Keys per object (contact counts differ): OBJECT_contacts, OBJECT_normals, ...
+        arrays = {"mu": MU, "torque_scale": TORQUE_SCALE}
+        for f in failures:
+            for key in ("contacts", "normals", "com", "q", "lower", "upper"):
+                arrays[f"{f['object']}_{key}"] = f[key]
+        np.savez(FAILURES, **arrays)
+        print(f"saved {sum(len(f['q']) for f in failures)} failing grasps to {FAILURES}")
+
+
+def main(argv=None):
+    args = parse(sys.argv[1:] if argv is None else argv)
+    info = machine()
+    print(
+        f"{info['date']}: nproc {info['nproc']}, {info['cpu']}, jax {info['jax']} "
+        f"({info['backend']}), load {info['load']}",
+        flush=True,
+    )
+    print(f"targets: {TARGETS}", flush=True)
+    failures: list = []
+    worker = Worker()
+    try:
+        results = []
+        for o in args.objects:
+            results.append(run_object(o, args, failures, worker))
+            save(results, args, info, failures, final=False)
+    finally:
+        worker.close()
+    save(results, args, info, failures, final=True)
+
+
+if __name__ == "__main__":
+    main()
