@@ -33,7 +33,8 @@ import trimesh
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxgws import cbf, quality, reference  # noqa: E402
+from jaxgws import cbf, reference  # noqa: E402
+from jaxgws.quality import ferrari_canny  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 YCB = ROOT / "jaxgws" / "data" / "ycb"
@@ -112,7 +113,7 @@ def sample_force_closure(mesh, n, count, rng, com):
         pts, faces = trimesh.sample.sample_surface(mesh, k * n, seed=int(rng.integers(2**31)))
         c = np.asarray(pts).reshape(k, n, 3)
         nrm = -np.asarray(mesh.face_normals)[faces].reshape(k, n, 3)
-        q = np.asarray(quality.ferrari_canny(c, nrm, com, mu=MU))
+        q = np.asarray(ferrari_canny(c, nrm, com, mu=MU))
         drawn += k
         keep = np.nonzero(q > 0)[0]
         contacts += list(c[keep])
@@ -162,7 +163,7 @@ def run_object(obj, name, n, table, args, rng, lines):
     rows = []
 
     def exact_fn(c, nv):
-        return quality.ferrari_canny(c, nv, com, mu=MU)
+        return ferrari_canny(c, nv, com, mu=MU)
 
     exact, t_exact, warm_exact = time_each(exact_fn, contacts, normals)
     log(f"  exact: {t_exact.sum():.1f} s + warm-up {warm_exact:.1f} s")

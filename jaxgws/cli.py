@@ -409,14 +409,14 @@ def make_scorer(method: str, norm: str, torque_scale: float) -> Callable[..., tu
     if method == "exact":
         import jax.numpy as jnp
 
-        from jaxgws import quality as quality_mod
+        from jaxgws.quality import quality
         from jaxgws.sharding import sharded
 
         def kernel(c, n, com, mu):
             # Hard fingers: torsion is zero; passing it traced keeps quality's concrete-value
             # checks off under this jit.
             torsion = jnp.zeros_like(mu)
-            r = quality_mod.quality(
+            r = quality(
                 c, n, com, mu=mu, norm=norm, torque_scale=torque_scale, torsion=torsion
             )
             return r.q, r.force_closure

@@ -130,6 +130,12 @@ def make_grasp(
       TypeError: non-numeric, boolean or complex input.
       ValueError: wrong shapes, NaN/inf, zero normals, out-of-range coefficients.
     """
+    # The geometry decides the dtype; Python-scalar coefficients follow it.
+    dtype = jnp.result_type(
+        *[jnp.asarray(x) if isinstance(x, np.ndarray) else x for x in (contacts, normals, com)]
+    )
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
     contacts = _as_float_array("contacts", contacts)
     normals = _as_float_array("normals", normals)
     com = _as_float_array("com", com)
@@ -181,7 +187,6 @@ def make_grasp(
     if nv is not None and np.any(np.linalg.norm(nv, axis=-1) <= 1e-12):
         raise ValueError("normals contains a zero-length normal")
 
-    dtype = jnp.result_type(contacts, normals, com, mu, torque_scale, torsion)
     n = contacts.shape[-2]
     # Normalise with a floor so that traced zero normals give finite values and gradients.
     length = jnp.sqrt(jnp.maximum(jnp.sum(normals**2, axis=-1, keepdims=True), 1e-30))

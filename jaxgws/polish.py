@@ -134,3 +134,50 @@ def polish(
     u = z[:6]
     ok = jnp.all(jnp.isfinite(u)) & (jnp.linalg.norm(u) > 0)
     return jnp.where(ok, u / jnp.where(ok, jnp.linalg.norm(u), 1.0), u0)
+
+
+def multipliers(
+    u: jax.Array, c: jax.Array, B: jax.Array, norm: str, threshold: float = 1e-4
+) -> tuple[jax.Array, jax.Array]:
+    """Contact multipliers at a minimiser ``u`` ``(6,)``: ``(s (n,), tau (n, m))``.
+
+    The subgradient that certifies optimality is ``g = sum_i s_i c_i + B_i^T tau_i`` (contact ``i``
+    pushes with normal force ``s_i`` and tangential force ``tau_i`` in its frame). The multipliers
+    come from the optimality system of :func:`polish` solved by least squares with ``u`` fixed;
+    they are what the envelope theorem differentiates when contacts sit on kinks.
+    """
+    n, m, _ = B.shape
+    u = u / jnp.linalg.norm(u)
+    states = _states(u, c, B, threshold, norm)
+    disk, hinge, inactive, apex = states
+
+    def residual(z: jax.Array) -> jax.Array:
+        return _residual(z, c, B, states, norm)
+
+    z = jnp.concatenate(
+        [u, combine(matrix_values(u, c, B), norm)[None], jnp.zeros(n * (m + 1), u.dtype)]
+    )
+    jac = jax.jacfwd(residual)(z)
+    z = z.at[6:].add(-jnp.linalg.lstsq(jac[:, 6:], residual(z))[0])
+    p = z[7:].reshape(n, m + 1)
+    bu = jnp.einsum("nmk,k->nm", B, u)
+    t = safe_norm(bu)
+    unit = bu / jnp.where(t > 0, t, 1.0)[:, None]
+    weight, tangent = p[:, 0], p[:, 1:]
+    if norm == "linf":
+        s = jnp.select(
+            [disk, apex, hinge, inactive],
+            [jnp.ones_like(weight), weight, weight, 0.0 * weight],
+            1.0,
+        )
+        tau = jnp.select(
+            [disk[:, None], apex[:, None], hinge[:, None], inactive[:, None]],
+            [tangent, tangent, weight[:, None] * unit, 0.0 * unit],
+            unit,
+        )
+    else:
+        s = jnp.where(disk | hinge, weight, 0.0)
+        tau = jnp.select(
+            [disk[:, None], hinge[:, None]], [tangent, weight[:, None] * unit], 0.0 * unit
+        )
+    return s, tau

@@ -29,7 +29,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from jaxgws import starts
 from jaxgws.descent import DescentOptions, descend, exact_value
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
-from jaxgws.polish import polish
+from jaxgws.polish import multipliers, polish
 from jaxgws.sharding import batch_mesh
 from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values
 
@@ -136,8 +136,13 @@ def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
 def _quality_one(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     u = jax.lax.stop_gradient(solve_direction(grasp, norm, soft, options))
     c, B = contact_matrices(grasp, soft=soft)
-    # Danskin: differentiate h at the fixed minimiser.
     q = combine(matrix_values(u, c, B), norm)
+    # Envelope theorem: dQ = u* . dg with the contact forces of the optimal subgradient held fixed
+    # (q = u* . g at the optimum). Differentiating h itself would be wrong at the kinks where the
+    # minimiser sits: a hinged contact contributes a share s_i in [0, 1], not 0 or 1.
+    s, tau = jax.lax.stop_gradient(multipliers(u, c, B, norm))
+    lagrangian = u @ (jnp.sum(s[:, None] * c, axis=0) + jnp.einsum("nmk,nm->k", B, tau))
+    q = jax.lax.stop_gradient(q) + (lagrangian - jax.lax.stop_gradient(lagrangian))
     closure = q > options.force_closure_tol
     return jnp.where(closure, q, 0.0), u, closure
 
