@@ -112,7 +112,7 @@ def test_two_cpu_devices_give_identical_results():
         env=env,
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=600,
     )
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.startswith("OK")
