@@ -416,9 +416,7 @@ def make_scorer(method: str, norm: str, torque_scale: float) -> Callable[..., tu
             # Hard fingers: torsion is zero; passing it traced keeps quality's concrete-value
             # checks off under this jit.
             torsion = jnp.zeros_like(mu)
-            r = quality(
-                c, n, com, mu=mu, norm=norm, torque_scale=torque_scale, torsion=torsion
-            )
+            r = quality(c, n, com, mu=mu, norm=norm, torque_scale=torque_scale, torsion=torsion)
             return r.q, r.force_closure
 
         return sharded(kernel)
