@@ -71,7 +71,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxgws import conic
-from jaxgws.grasp import ArrayLike, Grasp, make_grasp, tangent_frame
+from jaxgws.grasp import ArrayLike, Grasp, contact_frames, make_grasp, skew
 
 
 class CBFResult(NamedTuple):
@@ -96,27 +96,12 @@ class CBFResult(NamedTuple):
 # Geometry.
 
 
-def _frames(normals: jax.Array) -> jax.Array:
-    """``(n, 3, 3)`` contact frames ``R_i = [t1_i, t2_i, n_i]`` (columns)."""
-    t1, t2 = jax.vmap(tangent_frame)(normals)
-    return jnp.stack([t1, t2, normals], axis=-1)
-
-
-def _skew(r: jax.Array) -> jax.Array:
-    """``(..., 3, 3)`` cross-product matrices, ``skew(r) @ f = r x f``."""
-    z = jnp.zeros_like(r[..., 0])
-    x, y, w = r[..., 0], r[..., 1], r[..., 2]
-    return jnp.stack(
-        [jnp.stack([z, -w, y], -1), jnp.stack([w, z, -x], -1), jnp.stack([-y, x, z], -1)], -2
-    )
-
-
 def _skew_pinv(r: jax.Array, lam: jax.Array) -> jax.Array:
     """Pseudo-inverse of ``lam skew(r)``: ``-skew(r) / (lam ||r||^2)``; 0 where ``lam r = 0``."""
     sq = lam * lam * jnp.sum(r * r, axis=-1)
     ok = sq > 0
     inv = jnp.where(ok, 1.0 / jnp.where(ok, sq, 1.0), 0.0)
-    return -(lam * inv)[..., None, None] * _skew(r)
+    return -(lam * inv)[..., None, None] * skew(r)
 
 
 def _coupling(M: jax.Array, mu: jax.Array, guard: float) -> jax.Array:
@@ -144,10 +129,10 @@ class _Geometry(NamedTuple):
 
 
 def _geometry(grasp: Grasp, guard: float) -> _Geometry:
-    R = _frames(grasp.normals)
+    R = contact_frames(grasp.normals)
     r = grasp.contacts - grasp.com
     lam = grasp.torque_scale
-    SR = lam * _skew(r) @ R
+    SR = lam * skew(r) @ R
     Mf = jnp.einsum("iba,bc->iac", R, R[0])  # R_i' R_1
     SRpinv = jnp.swapaxes(R, -1, -2) @ _skew_pinv(r, lam)  # (S_i R_i)^+ = R_i' S_i^+
     Mt = SRpinv @ SR[0]

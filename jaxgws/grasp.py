@@ -218,3 +218,18 @@ def tangent_frame(normal: jax.Array) -> tuple[jax.Array, jax.Array]:
     t1 = jnp.stack([1.0 + s * x * x * a, s * b, -s * x])
     t2 = jnp.stack([b, s + y * y * a, -y])
     return t1, t2
+
+
+def contact_frames(normals: jax.Array) -> jax.Array:
+    """``(n, 3, 3)`` contact frames ``R_i = [t1_i, t2_i, n_i]`` (columns) for ``normals`` ``(n, 3)``."""
+    t1, t2 = jax.vmap(tangent_frame)(normals)
+    return jnp.stack([t1, t2, normals], axis=-1)
+
+
+def skew(r: jax.Array) -> jax.Array:
+    """``(..., 3, 3)`` cross-product matrices: ``skew(r) @ f = r x f``."""
+    z = jnp.zeros_like(r[..., 0])
+    x, y, w = r[..., 0], r[..., 1], r[..., 2]
+    return jnp.stack(
+        [jnp.stack([z, -w, y], -1), jnp.stack([w, z, -x], -1), jnp.stack([-y, x, z], -1)], -2
+    )

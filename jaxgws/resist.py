@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxgws import conic
-from jaxgws.grasp import ArrayLike, Grasp, make_grasp, tangent_frame
+from jaxgws.grasp import ArrayLike, Grasp, contact_frames, make_grasp, skew
 
 
 class ResistResult(NamedTuple):
@@ -55,21 +55,6 @@ class ResistResult(NamedTuple):
     status: jax.Array
 
 
-def _frames(normals: jax.Array) -> jax.Array:
-    """``(n, 3, 3)`` contact frames ``R_i = [t1_i, t2_i, n_i]`` (columns)."""
-    t1, t2 = jax.vmap(tangent_frame)(normals)
-    return jnp.stack([t1, t2, normals], axis=-1)
-
-
-def _skew(r: jax.Array) -> jax.Array:
-    """``(..., 3, 3)`` cross-product matrices: ``skew(r) @ f = r x f``."""
-    z = jnp.zeros_like(r[..., 0])
-    x, y, w = r[..., 0], r[..., 1], r[..., 2]
-    return jnp.stack(
-        [jnp.stack([z, -w, y], -1), jnp.stack([w, z, -x], -1), jnp.stack([-y, x, z], -1)], -2
-    )
-
-
 def resist_problem(grasp: Grasp, wrench: jax.Array) -> tuple[conic.Problem, conic.Cones]:
     """The conic problem of one grasp (``grasp`` unbatched): variables ``(x_1, ..., x_n, t)``.
 
@@ -78,8 +63,8 @@ def resist_problem(grasp: Grasp, wrench: jax.Array) -> tuple[conic.Problem, coni
     """
     n = grasp.contacts.shape[0]
     dtype = grasp.contacts.dtype
-    R = _frames(grasp.normals)  # (n, 3, 3)
-    S = grasp.torque_scale * _skew(grasp.contacts - grasp.com)  # (n, 3, 3)
+    R = contact_frames(grasp.normals)  # (n, 3, 3)
+    S = grasp.torque_scale * skew(grasp.contacts - grasp.com)  # (n, 3, 3)
     G = jnp.concatenate([R, S @ R], axis=1)  # (n, 6, 3)
     G = jnp.transpose(G, (1, 0, 2)).reshape(6, 3 * n)
     nv = 3 * n + 1
@@ -111,7 +96,7 @@ def _resist_one(grasp: Grasp, wrench: jax.Array, options: tuple) -> ResistResult
     sol = conic.solve(prob, cones, **dict(options))
     n = grasp.contacts.shape[0]
     local = sol.x[: 3 * n].reshape(n, 3)
-    forces = jnp.einsum("ijk,ik->ij", _frames(grasp.normals), local)
+    forces = jnp.einsum("ijk,ik->ij", contact_frames(grasp.normals), local)
     feasible = sol.status == conic.SOLVED
     forces = jnp.where(feasible, forces, 0.0)
     bound = jnp.where(feasible, jnp.max(local[:, 2]), jnp.inf)
