@@ -24,13 +24,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from jaxgws import starts
 from jaxgws.descent import DescentOptions, descend, exact_value
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
 from jaxgws.polish import multipliers, polish
-from jaxgws.sharding import batch_mesh
 from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values
 
 METHODS = ("exact", "cbf", "qhull")
@@ -205,15 +203,8 @@ def quality(
     # Pad the batch to a power of two (repeating grasps) so that nearby batch sizes share one
     # compiled program: the CLI's last chunk, the tests' small sets.
     padded = 1 << max(size - 1, 0).bit_length()
-    devices = jax.local_device_count()
-    traced = any(isinstance(x, jax.core.Tracer) for x in flat)
-    if devices > 1 and not traced:
-        padded = -(-padded // devices) * devices
     index = np.arange(padded) % max(size, 1)
     flat = jax.tree_util.tree_map(lambda x: x[index], flat)
-    if devices > 1 and not traced:
-        # Data parallel over the local devices: each grasp is independent, XLA splits the batch.
-        flat = jax.device_put(flat, NamedSharding(batch_mesh(), PartitionSpec("batch")))
     q, u, closure = _quality_flat(flat, norm, soft, options)
     q, u, closure = q[:size], u[:size], closure[:size]
     return QualityResult(q.reshape(batch), u.reshape(batch + (6,)), closure.reshape(batch))
