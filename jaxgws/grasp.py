@@ -130,18 +130,14 @@ def make_grasp(
       TypeError: non-numeric, boolean or complex input.
       ValueError: wrong shapes, NaN/inf, zero normals, out-of-range coefficients.
     """
-    # The geometry decides the dtype; Python-scalar coefficients follow it.
-    dtype = jnp.result_type(
-        *[jnp.asarray(x) if isinstance(x, np.ndarray) else x for x in (contacts, normals, com)]
-    )
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
     contacts = _as_float_array("contacts", contacts)
     normals = _as_float_array("normals", normals)
     com = _as_float_array("com", com)
     mu = _as_float_array("mu", mu)
     torque_scale = _as_float_array("torque_scale", torque_scale)
     torsion = _as_float_array("torsion", torsion)
+    # The geometry decides the dtype; the coefficients follow it.
+    dtype = jnp.result_type(contacts, normals, com)
 
     if contacts.ndim < 2 or contacts.shape[-1] != 3:
         raise ValueError(f"contacts must have shape (..., n, 3), got {contacts.shape}")
