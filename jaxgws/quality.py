@@ -97,33 +97,37 @@ def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: str, k: int) 
     return directions[jax.lax.top_k(-values, k)[1]]
 
 
-def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
-    """The minimising unit direction ``(6,)`` for ONE grasp (``contacts``: ``(n, 3)``)."""
+def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
+    """Candidate directions ``(k, 6)`` for ONE grasp: pair screws, best contact screws, best randoms.
+
+    ``k = n (n - 1) + n * screw_starts + random_starts``.
+    """
     c, B = contact_matrices(grasp, soft=soft)
     arms = lever_arms(grasp)
-    dtype = c.dtype
-    unit = _unit
-
-    randoms = starts.random_directions(options.random_directions, dtype)
+    randoms = starts.random_directions(options.random_directions, c.dtype)
     screws = starts.contact_screws(arms, options.screw_axes)
-    pairs = unit(starts.pair_axes(arms))
-    seeds = jnp.concatenate(
+    best_screws = jax.vmap(lambda s: _best(_unit(s), c, B, norm, options.screw_starts))(screws)
+    return jnp.concatenate(
         [
-            pairs,
-            unit(
-                jax.vmap(lambda s: _best(unit(s), c, B, norm, options.screw_starts))(screws)
-            ).reshape(-1, 6),
+            _unit(starts.pair_axes(arms)),
+            _unit(best_screws).reshape(-1, 6),
             _best(randoms, c, B, norm, options.random_starts),
         ]
     )
 
-    scale = _precondition(arms)
-    y0 = unit(_best(seeds, c, B, norm, options.descent_starts) / scale)
+
+def refine_direction(
+    grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
+) -> jax.Array:
+    """Descend from the best of ``seeds`` ``(k, 6)`` and polish; the best unit direction ``(6,)``."""
+    c, B = contact_matrices(grasp, soft=soft)
+    scale = _precondition(lever_arms(grasp))
+    y0 = _unit(_best(seeds, c, B, norm, options.descent_starts) / scale)
     y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
-    found = jnp.concatenate([seeds, unit(scale * y)])
+    found = jnp.concatenate([seeds, _unit(scale * y)])
 
     polish_from = _best(found, c, B, norm, options.polish_candidates)
-    thresholds = jnp.asarray(options.polish_thresholds, dtype)
+    thresholds = jnp.asarray(options.polish_thresholds, c.dtype)
     pairs_u = jnp.repeat(polish_from, thresholds.shape[0], axis=0)
     pairs_t = jnp.tile(thresholds, polish_from.shape[0])
     polished = jax.vmap(lambda u, t: polish(u, c, B, norm, t))(pairs_u, pairs_t)
@@ -131,8 +135,14 @@ def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     return _best(candidates, c, B, norm, 1)[0]
 
 
-def _quality_one(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
-    u = jax.lax.stop_gradient(solve_direction(grasp, norm, soft, options))
+def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
+    """The minimising unit direction ``(6,)`` for ONE grasp (``contacts``: ``(n, 3)``)."""
+    return refine_direction(grasp, seed_directions(grasp, norm, soft, options), norm, soft, options)
+
+
+def _finish_one(grasp: Grasp, u: jax.Array, norm: str, soft: bool, options: SolverOptions):
+    """``(q, u, closure)`` at the direction ``u``, with the envelope-theorem gradient of q."""
+    u = jax.lax.stop_gradient(u)
     c, B = contact_matrices(grasp, soft=soft)
     q = combine(matrix_values(u, c, B), norm)
     # Envelope theorem: dQ = u* . dg with the contact forces of the optimal subgradient held fixed
@@ -145,9 +155,83 @@ def _quality_one(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     return jnp.where(closure, q, 0.0), u, closure
 
 
-@functools.partial(jax.jit, static_argnames=("norm", "soft", "options"))
+def _quality_one(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+    return _finish_one(grasp, solve_direction(grasp, norm, soft, options), norm, soft, options)
+
+
+_STATIC = ("norm", "soft", "options")
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
 def _quality_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+    """The whole solve in one program (used when the inputs are traced: grad, jit, vmap)."""
     return jax.vmap(lambda g: _quality_one(g, norm, soft, options))(grasp)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _seed_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+    """Seeds ``(b, k, 6)`` and the exact value of the best one ``(b,)``."""
+
+    def one(g: Grasp):
+        seeds = seed_directions(g, norm, soft, options)
+        c, B = contact_matrices(g, soft=soft)
+        best = _best(seeds, c, B, norm, 1)[0]
+        return seeds, best, combine(matrix_values(best, c, B), norm)
+
+    return jax.vmap(one)(grasp)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _refine_flat(grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions):
+    return jax.vmap(lambda g, s: refine_direction(g, s, norm, soft, options))(grasp, seeds)
+
+
+@functools.partial(jax.jit, static_argnames=("norm", "soft"))
+def _value_flat(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
+    def one(g: Grasp, u: jax.Array) -> jax.Array:
+        c, B = contact_matrices(g, soft=soft)
+        return combine(matrix_values(u, c, B), norm)
+
+    return jax.vmap(one)(grasp, u)
+
+
+def _pad_rows(tree, size: int):
+    """``tree`` with its leading axis padded to the next power of two by repeating rows.
+
+    Nearby batch sizes then share one compiled program (the CLI's last chunk, small test sets).
+    """
+    padded = 1 << max(size - 1, 0).bit_length()
+    index = np.arange(padded) % max(size, 1)
+    return jax.tree_util.tree_map(lambda x: x[index], tree)
+
+
+def _is_traced(grasp: Grasp) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(grasp))
+
+
+def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+    """``(q, u, closure)`` of a flat batch, descending only on the grasps the seeds leave open.
+
+    Most candidate grasps sampled on a mesh are not force closure, and for nearly all of them some
+    seed already has support value 0 (up to ``force_closure_tol``): that seed certifies Q = 0. Those
+    grasps are dropped on the host before the expensive descent, which runs on the rest only.
+    """
+    size = grasp.mu.shape[0]
+    if _is_traced(grasp):
+        q, u, closure = _quality_flat(_pad_rows(grasp, size), norm, soft, options)
+        return q[:size], u[:size], closure[:size]
+    seeds, u, value = _seed_flat(_pad_rows(grasp, size), norm, soft, options)
+    seeds, u, value = seeds[:size], np.array(u[:size]), np.asarray(value[:size])
+    open_ = np.flatnonzero(~(value <= options.force_closure_tol))
+    if open_.size:
+        sub = jax.tree_util.tree_map(lambda x: x[open_], grasp)
+        refined = _refine_flat(
+            _pad_rows(sub, open_.size), _pad_rows(seeds[open_], open_.size), norm, soft, options
+        )
+        u[open_] = np.asarray(refined[: open_.size])
+    q = _value_flat(_pad_rows(grasp, size), _pad_rows(jnp.asarray(u), size), norm, soft)[:size]
+    closure = q > options.force_closure_tol
+    return jnp.where(closure, q, 0.0), jnp.asarray(u), closure
 
 
 def quality(
@@ -198,15 +282,7 @@ def quality(
     options = SolverOptions() if options is None else options
     if not soft:
         grasp = grasp._replace(torsion=jnp.zeros_like(grasp.torsion))
-    flat = grasp.flatten()
-    size = flat.mu.shape[0]
-    # Pad the batch to a power of two (repeating grasps) so that nearby batch sizes share one
-    # compiled program: the CLI's last chunk, the tests' small sets.
-    padded = 1 << max(size - 1, 0).bit_length()
-    index = np.arange(padded) % max(size, 1)
-    flat = jax.tree_util.tree_map(lambda x: x[index], flat)
-    q, u, closure = _quality_flat(flat, norm, soft, options)
-    q, u, closure = q[:size], u[:size], closure[:size]
+    q, u, closure = _solve_flat(grasp.flatten(), norm, soft, options)
     return QualityResult(q.reshape(batch), u.reshape(batch + (6,)), closure.reshape(batch))
 
 

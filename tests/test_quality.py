@@ -12,7 +12,7 @@ from conftest import load_certified
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxgws.quality import _quality_flat, ferrari_canny, quality
+from jaxgws.quality import _refine_flat, _seed_flat, _value_flat, ferrari_canny, quality
 from jaxgws.reference import certified_q
 from jaxgws.support import support_value
 
@@ -146,13 +146,28 @@ def test_batch_shapes_and_vmap_equal_loop(banana):
     np.testing.assert_allclose(per, flat, rtol=1e-12)
 
 
+def _cache_sizes():
+    return [f._cache_size() for f in (_seed_flat, _refine_flat, _value_flat)]
+
+
 def test_no_recompile_for_same_shapes(drill):
     c, n, com = drill["contacts"][:16], drill["normals"][:16], drill["com"]
     ferrari_canny(c, n, com, mu=0.3).block_until_ready()
-    before = _quality_flat._cache_size()
+    before = _cache_sizes()
     ferrari_canny(c + 1e-3, n, com + 1e-3, mu=0.35).block_until_ready()
     ferrari_canny(c[:12], n[:12], com, mu=0.3).block_until_ready()  # pads to 16 as well
-    assert _quality_flat._cache_size() == before
+    assert _cache_sizes() == before
+
+
+def test_staged_solve_matches_one_program(drill):
+    """Concrete inputs drop seed-certified non-FC grasps before the descent; traced inputs run one
+    program over all. Both must give the same Q on a mix of FC and non-FC grasps."""
+    c = np.concatenate([drill["contacts"][:6], drill["nonfc_contacts"][:6]])
+    n = np.concatenate([drill["normals"][:6], drill["nonfc_normals"][:6]])
+    staged = np.asarray(ferrari_canny(c, n, drill["com"], mu=0.3))
+    traced = np.asarray(jax.jit(lambda c: ferrari_canny(c, n, drill["com"], mu=0.3))(c))
+    assert np.all(staged[:6] > 0) and np.all(staged[6:] == 0)
+    np.testing.assert_allclose(staged, traced, rtol=1e-10, atol=0)
 
 
 def test_gradient_matches_finite_differences(banana):
