@@ -91,6 +91,17 @@ def _residual(z, c, B, states, norm):
     return jnp.concatenate([stationary, (u @ u - 1.0)[None], local.reshape(-1)])
 
 
+def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Minimum-norm-like solution of ``a x = b`` by regularised normal equations.
+
+    A batched SVD (``lstsq``) costs more than the whole Newton polish on CPU; the tiny ridge keeps
+    the normal equations solvable when the multipliers are not unique.
+    """
+    ata = a.T @ a
+    ridge = 1e-12 * (jnp.trace(ata) + jnp.finfo(a.dtype).tiny)
+    return jnp.linalg.solve(ata + ridge * jnp.eye(a.shape[1], dtype=a.dtype), a.T @ b)
+
+
 def polish(
     u0: jax.Array,
     c: jax.Array,
@@ -116,12 +127,15 @@ def polish(
     z = jnp.concatenate([u0, value[None], jnp.zeros(n * per_contact, u0.dtype)])
     # The system is linear in (Q, multipliers) for a fixed u: start from their least-squares values.
     jac = jax.jacfwd(residual)(z)
-    z = z.at[6:].add(-jnp.linalg.lstsq(jac[:, 6:], residual(z))[0])
+    z = z.at[6:].add(-_least_squares(jac[:, 6:], residual(z)))
     damping = jnp.asarray(_DAMPING, u0.dtype)
 
     def step(z: jax.Array, _) -> tuple[jax.Array, None]:
         r = residual(z)
-        dz = jnp.linalg.solve(jax.jacfwd(residual)(z), r)
+        jac = jax.jacfwd(residual)(z)
+        dz = jnp.linalg.solve(jac, r)
+        # Tied duplicates (equal contacts) make the system singular: take the least-squares step.
+        dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, _least_squares(jac, r))
         dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
         # Keep each step local: the states are only valid near u0.
         dz = dz * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dz[:6]), 1e-300))
@@ -158,7 +172,7 @@ def multipliers(
         [u, combine(matrix_values(u, c, B), norm)[None], jnp.zeros(n * (m + 1), u.dtype)]
     )
     jac = jax.jacfwd(residual)(z)
-    z = z.at[6:].add(-jnp.linalg.lstsq(jac[:, 6:], residual(z))[0])
+    z = z.at[6:].add(-_least_squares(jac[:, 6:], residual(z)))
     p = z[7:].reshape(n, m + 1)
     bu = jnp.einsum("nmk,k->nm", B, u)
     t = safe_norm(bu)

@@ -46,6 +46,7 @@ class SolverOptions(NamedTuple):
       descent: options of the smoothed Newton descent.
       polish_candidates: best descent results that are polished.
       polish_thresholds: state-detection tolerances tried for each polished candidate.
+      polish_iterations: damped Newton steps of each polish.
       force_closure_tol: Q at or below this (in units of unit normal force) is reported as 0.
     """
 
@@ -55,8 +56,9 @@ class SolverOptions(NamedTuple):
     random_starts: int = 2
     descent_starts: int = 12
     descent: DescentOptions = DescentOptions()
-    polish_candidates: int = 4
-    polish_thresholds: tuple[float, ...] = (0.3, 0.1, 0.03, 0.01)
+    polish_candidates: int = 3
+    polish_thresholds: tuple[float, ...] = (0.3, 0.1, 0.03)
+    polish_iterations: int = 6
     force_closure_tol: float = 1e-12
 
 
@@ -130,7 +132,9 @@ def refine_direction(
     thresholds = jnp.asarray(options.polish_thresholds, c.dtype)
     pairs_u = jnp.repeat(polish_from, thresholds.shape[0], axis=0)
     pairs_t = jnp.tile(thresholds, polish_from.shape[0])
-    polished = jax.vmap(lambda u, t: polish(u, c, B, norm, t))(pairs_u, pairs_t)
+    polished = jax.vmap(lambda u, t: polish(u, c, B, norm, t, options.polish_iterations))(
+        pairs_u, pairs_t
+    )
     candidates = jnp.concatenate([found, polished])
     return _best(candidates, c, B, norm, 1)[0]
 

@@ -118,15 +118,13 @@ def test_orderings(drill):
     dup_c = np.concatenate([c, c[:, :1]], axis=1)
     dup_n = np.concatenate([n, n[:, :1]], axis=1)
     q_1_dup = np.asarray(ferrari_canny(dup_c, dup_n, com, mu=0.3, norm="l1"))
-    # Grasp 0 is the known L1 miss (see test_known_l1_miss); the others agree.
-    np.testing.assert_allclose(q_1_dup[1:], q_1[1:], rtol=1e-6)
+    np.testing.assert_allclose(q_1_dup, q_1, rtol=1e-6)
     # A duplicated contact doubles its force set in the Minkowski sum: L-inf can only grow.
     assert np.all(np.asarray(ferrari_canny(dup_c, dup_n, com, mu=0.3)) >= q_inf * (1 - 1e-9))
 
 
-@pytest.mark.xfail(strict=True, reason="L1 seed/basin miss: 13% above the certified value")
-def test_known_l1_miss(drill):
-    """Drill grasp 0 under L1: the solver stops at a local minimum. Strict, so a fix shows up."""
+def test_l1_basin_regression(drill):
+    """Drill grasp 0 under L1 once stopped at a local minimum 13% above the certified value."""
     c, n, com = drill["contacts"][0], drill["normals"][0], drill["com"]
     q = float(ferrari_canny(c, n, com, mu=0.3, norm="l1"))
     up = float(certified_q(c, n, com, mu=0.3, norm="l1", tol=1e-8).upper)
