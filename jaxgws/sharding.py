@@ -2,12 +2,27 @@
 
 Grasps are independent, so a batch is split along its leading axis over a 1-D device mesh (axis
 ``"batch"``) and each device scores its slice: no communication, and every grasp's result is the
-one a single device computes. The batch is padded to a multiple of the device count by repeating
-its last row (a valid grasp, so padding never produces NaN or warnings) and trimmed afterwards.
+one a single device computes for that slice. The batch is padded to a multiple of the device count
+by repeating its last row (a valid grasp, so padding never produces NaN or warnings) and trimmed
+afterwards.
 
     scorer = sharded(lambda c, n: ferrari_canny(c, n, com, mu=0.3))
     q = scorer(contacts, normals)            # (B,) NumPy, from (B, n, 3) inputs
     q = shard_batch(fn, contacts, normals)   # one-off form
+
+How the slices run:
+
+* Accelerators: one ``shard_map`` program over the mesh, so the per-device program is exactly the
+  single-device one on its slice. (A plain ``jit`` over ``NamedSharding`` inputs lets the SPMD
+  partitioner insert collectives: it all-gathers the whole batch before every ``lax.top_k`` of the
+  exact solver.)
+* CPU with several devices: the slices run one after another, with one executable, on the mesh's
+  first device. Forced host devices (``--xla_force_host_platform_device_count``) share one
+  intra-op thread pool, and jaxlib's batched LAPACK kernels (the SVD behind ``jnp.linalg.lstsq``)
+  split their batch onto that same pool and block until it is done: when every pool thread is
+  such a blocked kernel of a concurrently running device program (2 devices on 2 cores), nothing
+  is left to run the work and the process deadlocks (jax 0.10.2). Results are the same; only the
+  concurrency is given up, which shared host cores could not offer safely anyway.
 
 Multi-host: every process runs on its own local devices; split the batch between processes with
 :func:`process_slice` (see the README's "Several machines" section).
@@ -20,7 +35,7 @@ from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 
 AXIS = "batch"
 
@@ -48,6 +63,16 @@ def pad_rows(x: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], extra, axis=0)], axis=0)
 
 
+def _shard_map(fn: Callable[..., Any], mesh: Mesh) -> Callable[..., Any]:
+    """``fn`` per device on its slice of every argument and output (no collectives)."""
+    spec = PartitionSpec(AXIS)
+    if hasattr(jax, "shard_map"):
+        return jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    from jax.experimental.shard_map import shard_map  # jax < 0.7
+
+    return shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_rep=False)
+
+
 def process_slice(size: int) -> slice:
     """This process's contiguous share of a flat batch of ``size`` (multi-host runs).
 
@@ -63,14 +88,22 @@ class ShardedBatchFn:
     ``fn(*arrays)`` must map arrays with a common leading batch axis ``B`` to a pytree of arrays
     with leading axis ``B``, each output row depending only on the same input rows (a vmapped
     per-grasp kernel). Calls take host arrays and return NumPy arrays. Compiled executables are
-    cached per padded input shape, so chunks of one size compile once.
+    cached per padded input shape, so chunks of one size compile once. Each device's slice is
+    scored by the program a single device runs on an array of the slice's shape, so results are
+    bit for bit those of ``sharded(fn, devices=[d])`` applied slice by slice.
+
+    ``serial`` is true on a CPU mesh of several devices: the slices then run one after another on
+    the first device (see the module docstring: concurrent CPU device programs can deadlock).
     """
 
     def __init__(self, fn: Callable[..., Any], mesh: Mesh):
         self.fn = fn
         self.mesh = mesh
         self.sharding = NamedSharding(mesh, PartitionSpec(AXIS))
-        self._jit = jax.jit(fn)
+        devices = list(mesh.devices.flat)
+        self.serial = len(devices) > 1 and any(d.platform == "cpu" for d in devices)
+        self._device = devices[0]
+        self._jit = jax.jit(fn) if self.serial else jax.jit(_shard_map(fn, mesh))
         self._compiled: dict[tuple, Any] = {}
 
     @property
@@ -93,11 +126,25 @@ class ShardedBatchFn:
         return [pad_rows(a, target) for a in host], n
 
     def compile(self, *arrays: Any, size: int | None = None) -> Any:
-        """Compile (ahead of time) for arrays like these padded to ``size`` rows; returns it."""
+        """Compile (ahead of time) for arrays like these padded to ``size`` rows; returns it.
+
+        The executable takes the whole padded batch sharded over the mesh, or (``serial``) one
+        device's slice of it, placed on the mesh's first device.
+        """
         padded, _ = self._prepare(arrays, size)
         key = tuple((a.shape, a.dtype.str) for a in padded)
         if key not in self._compiled:
-            specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding) for a in padded]
+            if self.serial:
+                rows = padded[0].shape[0] // self.n_devices
+                place = SingleDeviceSharding(self._device)
+                shapes = [(rows,) + a.shape[1:] for a in padded]
+            else:
+                place = self.sharding
+                shapes = [a.shape for a in padded]
+            specs = [
+                jax.ShapeDtypeStruct(shape, a.dtype, sharding=place)
+                for shape, a in zip(shapes, padded, strict=True)
+            ]
             self._compiled[key] = self._jit.lower(*specs).compile()
         return self._compiled[key]
 
@@ -109,9 +156,16 @@ class ShardedBatchFn:
         """
         padded, n = self._prepare(arrays, size)
         exe = self.compile(*padded)
-        placed = [jax.device_put(a, self.sharding) for a in padded]
-        out = exe(*placed)
-        return jax.tree_util.tree_map(lambda y: np.asarray(y)[:n], out)
+        if not self.serial:
+            out = exe(*[jax.device_put(a, self.sharding) for a in padded])
+            return jax.tree_util.tree_map(lambda y: np.asarray(y)[:n], out)
+        rows = padded[0].shape[0] // self.n_devices
+        parts = []
+        for start in range(0, n, rows):  # slices made only of padding are skipped
+            chunk = [jax.device_put(a[start : start + rows], self._device) for a in padded]
+            # Converting to NumPy waits for this slice before the next one is dispatched.
+            parts.append(jax.tree_util.tree_map(np.asarray, exe(*chunk)))
+        return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys)[:n], *parts)
 
 
 def sharded(

@@ -65,13 +65,14 @@ def test_rejects_mismatched_or_empty_batches():
 
 _TWO_DEVICES = textwrap.dedent(
     """
+    import re
     import jax, numpy as np
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.mesh import load_mesh
     from jaxgws.quality import quality
     from jaxgws.sampling import sample_grasps
-    from jaxgws.sharding import sharded
+    from jaxgws.sharding import _shard_map, sharded
     from test_sharding import _batch, _support_fn
 
     # Closed-form kernel: bit for bit the same on two devices as on one.
@@ -82,8 +83,30 @@ _TWO_DEVICES = textwrap.dedent(
     a, b = two(c, n, mu), one(c, n, mu)
     assert all(np.array_equal(a[k], b[k]) for k in a)
 
-    # The exact solver on two forced CPU devices hangs (XLA CPU, jax 0.10.2): not exercised here
-    # until that is understood; the closed-form kernel above checks the sharding machinery.
+    # The exact solver (LAPACK SVD, top_k, loops): it used to deadlock on two CPU devices. Each
+    # device's slice must give bit for bit what one device gives on that slice.
+    m = load_mesh("035_power_drill", com="points")
+    g = sample_grasps(m, 4, 16, seed=0)
+    c, n = g.contacts[8:], g.normals[8:]  # two of these eight are force closure
+    com = np.asarray(m.vertices).mean(0)
+
+    def exact(c, n):
+        r = quality(c, n, com, mu=0.3)
+        return r.q, r.direction
+
+    two, one = sharded(exact), sharded(exact, devices=jax.devices()[:1])
+    assert two.serial and not one.serial
+    q2, u2 = two(c, n)
+    halves = [one(c[s], n[s]) for s in (slice(0, 4), slice(4, 8))]
+    assert np.array_equal(q2, np.concatenate([h[0] for h in halves]))
+    assert np.array_equal(u2, np.concatenate([h[1] for h in halves]))
+    assert q2.shape == (8,) and np.count_nonzero(q2 > 0) == 2, q2
+
+    # The one-program form used off CPU: shard_map leaves no collective in the exact solver
+    # (plain jit over NamedSharding inputs all-gathers the batch before every lax.top_k).
+    spec = jax.ShapeDtypeStruct(c.shape, c.dtype, sharding=two.sharding)
+    hlo = jax.jit(_shard_map(exact, two.mesh)).lower(spec, spec).compile().as_text()
+    assert not re.search(r"all-gather|all-reduce|collective-permute|all-to-all", hlo)
     print("OK")
     """
 )
@@ -100,7 +123,7 @@ def test_two_cpu_devices_give_identical_results():
         env=env,
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=300,
     )
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.startswith("OK")
