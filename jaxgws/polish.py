@@ -95,7 +95,9 @@ def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:
     """Minimum-norm-like solution of ``a x = b`` by regularised normal equations.
 
     A batched SVD (``lstsq``) costs more than the whole Newton polish on CPU; the tiny ridge keeps
-    the normal equations solvable when the multipliers are not unique.
+    the normal equations solvable when the multipliers are not unique. Keep the solver's LAPACK
+    calls in one dependent chain: jaxlib's batched CPU kernels split their batch onto XLA's thread
+    pool and wait for it, so two independent ones running at once on a 2-core pool deadlock.
     """
     ata = a.T @ a
     ridge = 1e-12 * (jnp.trace(ata) + jnp.finfo(a.dtype).tiny)
@@ -132,10 +134,10 @@ def polish(
 
     def step(z: jax.Array, _) -> tuple[jax.Array, None]:
         r = residual(z)
-        jac = jax.jacfwd(residual)(z)
-        dz = jnp.linalg.solve(jac, r)
-        # Tied duplicates (equal contacts) make the system singular: take the least-squares step.
-        dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, _least_squares(jac, r))
+        # Least squares rather than a plain solve: tied duplicates (equal contacts) make the
+        # system singular. One batched LAPACK call per step, never two independent ones (see
+        # _least_squares).
+        dz = _least_squares(jax.jacfwd(residual)(z), r)
         dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
         # Keep each step local: the states are only valid near u0.
         dz = dz * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dz[:6]), 1e-300))
