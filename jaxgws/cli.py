@@ -399,27 +399,61 @@ def write_results(path: str, q: np.ndarray, fc: np.ndarray, meta: dict[str, Any]
 # --------------------------------------------------------------------------- scoring
 
 
+class _StagedExact:
+    """The exact scorer on one device: ``quality`` on host arrays (see :func:`make_scorer`)."""
+
+    def __init__(self, norm: str, torque_scale: float):
+        self.norm, self.torque_scale = norm, torque_scale
+
+    def compile(self, contacts, normals, com, mu, size: int | None = None) -> None:
+        from jaxgws.quality import compile_for
+
+        size = len(contacts) if size is None else size
+        compile_for(
+            contacts[:1],
+            normals[:1],
+            com[:1],
+            mu=mu[:1],
+            size=size,
+            norm=self.norm,
+            torque_scale=self.torque_scale,
+        )
+
+    def __call__(self, contacts, normals, com, mu, size: int | None = None):
+        from jaxgws.quality import quality
+
+        r = quality(contacts, normals, com, mu=mu, norm=self.norm, torque_scale=self.torque_scale)
+        return np.asarray(r.q), np.asarray(r.force_closure)
+
+
 def make_scorer(method: str, norm: str, torque_scale: float) -> Callable[..., tuple]:
     """``score(contacts, normals, com, mu) -> (q, force_closure)`` on flat batches (host arrays).
 
-    ``"exact"`` runs ``jaxgws.quality.quality`` data-parallel over the local devices (compiled
-    once per chunk size); ``"cbf"`` and ``"qhull"`` call the reproduction paths as they are
-    (their force-closure flag is ``q > 0``).
+    ``"exact"`` runs :func:`jaxgws.quality.quality` (compiled once per chunk size): on one device,
+    or on a CPU with forced host devices, in its staged form, which skips the descent for grasps a
+    seed already certifies as not force closure; across several accelerators, data-parallel with
+    :func:`jaxgws.sharding.sharded`. ``"cbf"`` and ``"qhull"`` call the reproduction paths as they
+    are (their force-closure flag is ``q > 0``).
     """
     if method == "exact":
+        import jax
         import jax.numpy as jnp
 
         from jaxgws.quality import quality
-        from jaxgws.sharding import sharded
 
-        def kernel(c, n, com, mu):
-            # Hard fingers: torsion is zero; passing it traced keeps quality's concrete-value
-            # checks off under this jit.
-            torsion = jnp.zeros_like(mu)
-            r = quality(c, n, com, mu=mu, norm=norm, torque_scale=torque_scale, torsion=torsion)
-            return r.q, r.force_closure
+        devices = jax.local_devices()
+        if len(devices) > 1 and devices[0].platform != "cpu":
+            from jaxgws.sharding import sharded
 
-        return sharded(kernel)
+            def kernel(c, n, com, mu):
+                # Hard fingers: torsion is zero; passing it traced keeps quality's concrete-value
+                # checks off under this jit.
+                torsion = jnp.zeros_like(mu)
+                r = quality(c, n, com, mu=mu, norm=norm, torque_scale=torque_scale, torsion=torsion)
+                return r.q, r.force_closure
+
+            return sharded(kernel)
+        return _StagedExact(norm, torque_scale)
     if method == "cbf":
         from jaxgws import cbf
 

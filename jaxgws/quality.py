@@ -199,12 +199,19 @@ def _value_flat(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
     return jax.vmap(one)(grasp, u)
 
 
-def _pad_rows(tree, size: int):
-    """``tree`` with its leading axis padded to the next power of two by repeating rows.
+REFINE_BLOCK = 256  # grasps per descent call: one compiled program whatever the open count
+
+
+def _pow2(size: int) -> int:
+    return 1 << max(size - 1, 0).bit_length()
+
+
+def _pad_rows(tree, size: int, padded: int | None = None):
+    """``tree`` with its leading axis padded (repeating rows) to ``padded`` or the next power of two.
 
     Nearby batch sizes then share one compiled program (the CLI's last chunk, small test sets).
     """
-    padded = 1 << max(size - 1, 0).bit_length()
+    padded = _pow2(size) if padded is None else padded
     index = np.arange(padded) % max(size, 1)
     return jax.tree_util.tree_map(lambda x: x[index], tree)
 
@@ -213,29 +220,80 @@ def _is_traced(grasp: Grasp) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(grasp))
 
 
+def _refine_blocks(
+    grasp: Grasp, seeds: jax.Array, block: int, norm: str, soft: bool, options: SolverOptions
+):
+    """:func:`refine_direction` over a flat batch in blocks of ``block`` grasps (last one padded)."""
+    size = grasp.mu.shape[0]
+    out = []
+    for start in range(0, size, block):
+        part = slice(start, min(start + block, size))
+        count = part.stop - part.start
+        sub = jax.tree_util.tree_map(lambda x, part=part: x[part], (grasp, seeds))
+        g, s = _pad_rows(sub, count, block)
+        out.append(np.asarray(_refine_flat(g, s, norm, soft, options))[:count])
+    return np.concatenate(out)
+
+
 def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     """``(q, u, closure)`` of a flat batch, descending only on the grasps the seeds leave open.
 
     Most candidate grasps sampled on a mesh are not force closure, and for nearly all of them some
     seed already has support value 0 (up to ``force_closure_tol``): that seed certifies Q = 0. Those
-    grasps are dropped on the host before the expensive descent, which runs on the rest only.
+    grasps are dropped on the host before the expensive descent, which runs on the rest only, in
+    blocks of a fixed size so that one program serves any number of open grasps.
     """
     size = grasp.mu.shape[0]
     if _is_traced(grasp):
         q, u, closure = _quality_flat(_pad_rows(grasp, size), norm, soft, options)
         return q[:size], u[:size], closure[:size]
+    # Host-side gathers in NumPy: indexing device arrays would compile a program per shape.
+    grasp = jax.tree_util.tree_map(np.asarray, grasp)
     seeds, u, value = _seed_flat(_pad_rows(grasp, size), norm, soft, options)
-    seeds, u, value = seeds[:size], np.array(u[:size]), np.asarray(value[:size])
+    seeds, u, value = np.asarray(seeds)[:size], np.array(u)[:size], np.asarray(value)[:size]
     open_ = np.flatnonzero(~(value <= options.force_closure_tol))
     if open_.size:
         sub = jax.tree_util.tree_map(lambda x: x[open_], grasp)
-        refined = _refine_flat(
-            _pad_rows(sub, open_.size), _pad_rows(seeds[open_], open_.size), norm, soft, options
-        )
-        u[open_] = np.asarray(refined[: open_.size])
-    q = _value_flat(_pad_rows(grasp, size), _pad_rows(jnp.asarray(u), size), norm, soft)[:size]
+        # The block size follows the whole batch, not the open count: one program per chunk size.
+        block = min(_pow2(size), REFINE_BLOCK)
+        u[open_] = _refine_blocks(sub, seeds[open_], block, norm, soft, options)
+    q = np.asarray(_value_flat(_pad_rows(grasp, size), _pad_rows(u, size), norm, soft))[:size]
     closure = q > options.force_closure_tol
-    return jnp.where(closure, q, 0.0), jnp.asarray(u), closure
+    return jnp.asarray(np.where(closure, q, 0.0)), jnp.asarray(u), jnp.asarray(closure)
+
+
+def compile_for(
+    contacts: ArrayLike,
+    normals: ArrayLike,
+    com: ArrayLike,
+    *,
+    mu: ArrayLike,
+    size: int,
+    norm: str = "linf",
+    torque_scale: ArrayLike = 1.0,
+    options: SolverOptions | None = None,
+) -> None:
+    """Compile, by running them once, the programs :func:`quality` uses on ``size`` grasps like these.
+
+    Arguments as for :func:`quality` (hard fingers), for at least one grasp; its first grasp is
+    repeated. For callers that time compilation apart from scoring (the CLI, benchmarks).
+    """
+    options = SolverOptions() if options is None else options
+    grasp = _hard_grasp(contacts, normals, com, mu, torque_scale).flatten()
+    one = jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], grasp)
+    full = _pad_rows(one, 1, _pow2(size))
+    seeds = np.asarray(_seed_flat(full, norm, False, options)[0])
+    block = min(_pow2(size), REFINE_BLOCK)
+    g, s = _pad_rows((one, seeds[:1]), 1, block)
+    jax.block_until_ready(_refine_flat(g, s, norm, False, options))
+    u = np.zeros((_pow2(size), 6), seeds.dtype)
+    u[:, 0] = 1.0
+    jax.block_until_ready(_value_flat(full, u, norm, False))
+
+
+def _hard_grasp(contacts, normals, com, mu, torque_scale) -> Grasp:
+    grasp = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=0.0)
+    return grasp._replace(torsion=jnp.zeros_like(grasp.torsion))
 
 
 def quality(
