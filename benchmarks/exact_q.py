@@ -15,9 +15,11 @@ Per object:
   candidates with exact Q = 0 from the same draw, certified too: a certified Q > 0 among them is a
   force-closure grasp the solver missed. Non-FC grasps (certified Q = 0) are counted with exact
   q == 0.0 exactly.
-- throughput of ``ferrari_canny`` on the ``--batch`` candidates (FC or not) after compilation:
+- throughput of ``ferrari_canny`` on the ``--batch`` candidates (FC or not; the solver skips the
+  descent for grasps a seed certifies as Q = 0) and on ``--batch`` FC grasps only (the pool's FC
+  grasps repeated), after compilation:
   median of ``--repeats`` timings; compile time = first call minus that median.
-- per-grasp time ratios: certified (median over the accuracy grasps) and Qhull-8 L-inf
+- per-grasp time ratios (exact solver on the FC-only batch): certified (median over the accuracy grasps) and Qhull-8 L-inf
   (``reference.qhull_q``, median over ``--qhull-grasps`` of the accuracy grasps) against the exact
   solver's batched per-grasp time.
 - ``--float32``: the same accuracy grasps and throughput batch in float32.
@@ -256,6 +258,17 @@ def run_object(name, args, failures, worker):
         flush=True,
     )
 
+    # Throughput on force-closure grasps only (the pool's FC grasps repeated to a full batch): every
+    # grasp then needs the descent, which the staged solver skips for seed-certified non-FC ones.
+    fc_all = np.flatnonzero(q > 0)
+    if len(fc_all):
+        rows = np.resize(fc_all, args.batch)
+        f_fc, m_fc, _ = throughput(contacts[rows], normals[rows], com, jnp.float64, args.repeats)
+        res["rate_fc"], res["median_fc"] = args.batch / m_fc, m_fc
+        print(f"float64 batch {args.batch}, FC only: {res['rate_fc']:.0f} grasps/s", flush=True)
+    else:
+        res["rate_fc"], res["median_fc"] = np.nan, np.nan
+
     # Certified reference, one grasp at a time, timed.
     def certify(idx):
         out = []
@@ -296,7 +309,8 @@ def run_object(name, args, failures, worker):
     res["nonfc_zero"] = int(np.sum(nonfc_q == 0.0))
     res["cert_time"] = float(np.median(t_fc[confirmed])) if len(sel) else np.nan
     res["cert_time_nonfc"] = float(np.median(t_z)) if len(t_z) else np.nan
-    per_grasp = med / args.batch
+    # Ratios use the FC-only batch: certified_q's time is the median over FC grasps too.
+    per_grasp = res["median_fc"] / args.batch
     res["per_grasp"] = per_grasp
     res["cert_ratio"] = res["cert_time"] / per_grasp
     print(
@@ -415,7 +429,14 @@ def table(results, args, info) -> str:
         )
     row("exact Q > 0 but certified 0 (false FC)", [str(r["false_fc"]) for r in results])
     row("exact Q = 0 but certified FC (missed FC)", [str(r["missed_fc"]) for r in results])
-    row(f"float64 throughput, batch {args.batch} (grasps/s)", [f"{r['rate']:.0f}" for r in results])
+    row(
+        f"float64 throughput, batch {args.batch} sampled candidates (grasps/s)",
+        [f"{r['rate']:.0f}" for r in results],
+    )
+    row(
+        f"float64 throughput, batch {args.batch} FC grasps only (grasps/s)",
+        [fmt(r["rate_fc"], ".0f") for r in results],
+    )
     row(
         "float64 batch time median / first call (s)",
         [f"{r['median']:.2f} / {r['first']:.1f}" for r in results],
@@ -433,7 +454,7 @@ def table(results, args, info) -> str:
             "float32 compile time ≈ first - median (s)",
             [f"{r['f32_first'] - r['f32_median']:.1f}" for r in results],
         )
-    row("exact per grasp, batched (ms)", [f"{r['per_grasp'] * 1e3:.3f}" for r in results])
+    row("exact per FC grasp, batched (ms)", [f"{r['per_grasp'] * 1e3:.3f}" for r in results])
     row("certified_q per grasp, median FC (s)", [f"{r['cert_time']:.3f}" for r in results])
     row(
         "certified_q per grasp, median non-FC (ms)",
