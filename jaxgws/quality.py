@@ -200,6 +200,7 @@ def _value_flat(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
 
 
 REFINE_BLOCK = 256  # grasps per descent call: one compiled program whatever the open count
+SEED_BLOCK = 1024  # grasps per seed call: bounds the memory of the seed scoring
 
 
 def _pow2(size: int) -> int:
@@ -220,19 +221,20 @@ def _is_traced(grasp: Grasp) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(grasp))
 
 
-def _refine_blocks(
-    grasp: Grasp, seeds: jax.Array, block: int, norm: str, soft: bool, options: SolverOptions
-):
-    """:func:`refine_direction` over a flat batch in blocks of ``block`` grasps (last one padded)."""
-    size = grasp.mu.shape[0]
-    out = []
+def _in_blocks(fn, arrays: tuple, block: int) -> tuple:
+    """``fn(*arrays)`` over the leading axis in blocks of ``block`` rows (the last one padded).
+
+    ``arrays``: NumPy pytrees with a common leading axis; ``fn`` returns a tuple of arrays with that
+    leading axis. Outputs come back as NumPy arrays, trimmed to the input length.
+    """
+    size = jax.tree_util.tree_leaves(arrays)[0].shape[0]
+    parts = []
     for start in range(0, size, block):
-        part = slice(start, min(start + block, size))
-        count = part.stop - part.start
-        sub = jax.tree_util.tree_map(lambda x, part=part: x[part], (grasp, seeds))
-        g, s = _pad_rows(sub, count, block)
-        out.append(np.asarray(_refine_flat(g, s, norm, soft, options))[:count])
-    return np.concatenate(out)
+        count = min(block, size - start)
+        sub = jax.tree_util.tree_map(lambda x, s=start, k=count: x[s : s + k], arrays)
+        out = fn(*_pad_rows(sub, count, block))
+        parts.append([np.asarray(y)[:count] for y in out])
+    return tuple(np.concatenate(ys) for ys in zip(*parts, strict=True))
 
 
 def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
@@ -249,14 +251,18 @@ def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
         return q[:size], u[:size], closure[:size]
     # Host-side gathers in NumPy: indexing device arrays would compile a program per shape.
     grasp = jax.tree_util.tree_map(np.asarray, grasp)
-    seeds, u, value = _seed_flat(_pad_rows(grasp, size), norm, soft, options)
-    seeds, u, value = np.asarray(seeds)[:size], np.array(u)[:size], np.asarray(value)[:size]
+    # Seeds in blocks too: their (block, ~1300 directions, n) values dominate memory otherwise.
+    seeds, u, value = _in_blocks(
+        lambda g: _seed_flat(g, norm, soft, options), (grasp,), min(_pow2(size), SEED_BLOCK)
+    )
     open_ = np.flatnonzero(~(value <= options.force_closure_tol))
     if open_.size:
-        sub = jax.tree_util.tree_map(lambda x: x[open_], grasp)
+        sub = jax.tree_util.tree_map(lambda x: x[open_], (grasp, seeds))
         # The block size follows the whole batch, not the open count: one program per chunk size.
         block = min(_pow2(size), REFINE_BLOCK)
-        u[open_] = _refine_blocks(sub, seeds[open_], block, norm, soft, options)
+        (u[open_],) = _in_blocks(
+            lambda g, s: (_refine_flat(g, s, norm, soft, options),), sub, block
+        )
     q = np.asarray(_value_flat(_pad_rows(grasp, size), _pad_rows(u, size), norm, soft))[:size]
     closure = q > options.force_closure_tol
     return jnp.asarray(np.where(closure, q, 0.0)), jnp.asarray(u), jnp.asarray(closure)
@@ -282,7 +288,9 @@ def compile_for(
     grasp = _hard_grasp(contacts, normals, com, mu, torque_scale).flatten()
     one = jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], grasp)
     full = _pad_rows(one, 1, _pow2(size))
-    seeds = np.asarray(_seed_flat(full, norm, False, options)[0])
+    seeds = np.asarray(
+        _seed_flat(_pad_rows(one, 1, min(_pow2(size), SEED_BLOCK)), norm, False, options)[0]
+    )
     block = min(_pow2(size), REFINE_BLOCK)
     g, s = _pad_rows((one, seeds[:1]), 1, block)
     jax.block_until_ready(_refine_flat(g, s, norm, False, options))
