@@ -39,10 +39,14 @@ def _pieces(u: jax.Array, c: jax.Array, B: jax.Array):
     return bu, t, c @ u + t, smooth
 
 
-def _states(u: jax.Array, c: jax.Array, B: jax.Array, threshold: float, norm: str):
+def _states(
+    u: jax.Array, c: jax.Array, B: jax.Array, threshold: float, norm: str, local: bool = False
+):
     bu, t, a, _ = _pieces(u, c, B)
     value = combine(a, norm)
-    tol = threshold * value
+    # Tolerances relative to h, or (local) to each contact's own tangential size: near the boundary
+    # of force closure h is tiny while every contact is close to, not on, its hinge.
+    tol = threshold * (jnp.maximum(value, t) if local else value)
     if norm == "linf":
         flat = t < tol
         disk = flat & (a > tol)
@@ -111,16 +115,18 @@ def polish(
     norm: str,
     threshold: float | jax.Array,
     iterations: int = 10,
+    local: bool = False,
 ) -> jax.Array:
     """Newton-solve the optimality system for the contact states read off ``u0`` ``(6,)``.
 
     ``threshold``: relative tolerance that decides the states (e.g. ``|a_i| <= threshold * h`` is a
-    hinge). Returns the unit direction ``(6,)`` found (possibly no better than ``u0``).
+    hinge; with ``local``, ``threshold * max(h, ||B_i u||)``). Returns the unit direction ``(6,)``
+    found (possibly no better than ``u0``).
     """
     n, m, _ = B.shape
     per_contact = m + 1
     u0 = u0 / jnp.linalg.norm(u0)
-    states = _states(u0, c, B, threshold, norm)
+    states = _states(u0, c, B, threshold, norm, local)
 
     def residual(z: jax.Array) -> jax.Array:
         return _residual(z, c, B, states, norm)

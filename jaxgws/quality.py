@@ -135,8 +135,12 @@ def refine_direction(
     polished = jax.vmap(lambda u, t: polish(u, c, B, norm, t, options.polish_iterations))(
         pairs_u, pairs_t
     )
-    candidates = jnp.concatenate([found, polished])
-    return _best(candidates, c, B, norm, 1)[0]
+    # One more polish with contact-relative tolerances from the best point: it lands grasps at the
+    # boundary of force closure (tiny h, all contacts nearly hinged) on h = 0 exactly.
+    best = _best(jnp.concatenate([found, polished]), c, B, norm, 1)[0]
+    edge = polish(best, c, B, norm, 0.01, options.polish_iterations, local=True)
+    again = polish(edge, c, B, norm, 0.01, options.polish_iterations, local=True)
+    return _best(jnp.stack([best, edge, again]), c, B, norm, 1)[0]
 
 
 def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:

@@ -4,6 +4,8 @@ reference, provable zeros, exact identities (rigid motion, scaling, orderings), 
 Batches are kept at sizes that pad to 16 or 32 grasps, so the whole file compiles few programs.
 """
 
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -305,3 +307,14 @@ def test_hypothesis_bad_shapes_and_values(shape, nan_at):
         return  # a valid grasp: nothing to reject
     with pytest.raises(ValueError):
         ferrari_canny(contacts, normals, com, mu=0.3)
+
+
+def test_boundary_of_force_closure_gives_exact_zero():
+    """Non-FC grasps whose contacts are all nearly hinged once scored 1e-6..2e-5 instead of 0."""
+    d = np.load(pathlib.Path(__file__).parent / "data" / "boundary_nonfc.npz")
+    for tag in ("banana", "cleanser"):
+        c, n, com = d[f"{tag}_contacts"], d[f"{tag}_normals"], d[f"{tag}_com"]
+        q = np.asarray(ferrari_canny(c, n, com, mu=0.3))
+        np.testing.assert_array_equal(q, 0.0)
+        for i in range(len(c)):
+            assert certified_q(c[i], n[i], com, mu=0.3, tol=1e-8).upper == 0.0
