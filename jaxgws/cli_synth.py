@@ -33,7 +33,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--norm", choices=("linf", "l1"), default="linf")
     p.add_argument("--torque-scale", type=float, default=1.0, help="lambda (1/m), default 1")
     p.add_argument(
-        "--lr", type=float, default=None, help="Adam step (m); default 0.01 * length at 300 steps"
+        "--lr", type=float, default=None, help="Adam step (m); default 0.06 * length at 300 steps"
     )
     p.add_argument("--min-distance", type=float, default=0.0, help="least contact spacing (m)")
     region = p.add_mutually_exclusive_group()

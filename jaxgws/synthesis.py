@@ -353,11 +353,14 @@ def _initial_contacts(mesh, n_contacts, batch, seed, kind, a, b):
 
 
 def default_lr(length: float, steps: int) -> float:
-    """Default step (m): ``clip(3 / steps, 0.002, 0.05) * length`` (``0.01 * length`` at 300 steps).
+    """Default step (m): ``clip(18 / steps, 0.012, 0.3) * length`` (``0.06 * length`` at 300 steps).
 
-    The contacts can travel a few characteristic lengths over the run, whatever its length.
+    The contacts can travel many characteristic lengths over the run, whatever its length. Measured
+    at batch 256 x 300 steps (mu = 0.3): against the earlier ``0.01 * length``, the median final Q
+    rose on the banana (0.0074 -> 0.0076), drill (0.0220 -> 0.0324) and cleanser (0.0469 -> 0.0548),
+    and more grasps ended force closure (97 %, 99.6 %, 100 %).
     """
-    return float(np.clip(3.0 / max(int(steps), 1), 0.002, 0.05)) * float(length)
+    return float(np.clip(18.0 / max(int(steps), 1), 0.012, 0.3)) * float(length)
 
 
 @functools.lru_cache(maxsize=32)
