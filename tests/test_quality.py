@@ -14,7 +14,14 @@ from conftest import load_certified
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxgws.quality import _refine_flat, _seed_flat, _value_flat, ferrari_canny, quality
+from jaxgws.quality import (
+    _refine_flat,
+    _seed_flat,
+    _value_flat,
+    compile_for,
+    ferrari_canny,
+    quality,
+)
 from jaxgws.reference import certified_q
 from jaxgws.support import support_value
 
@@ -156,6 +163,16 @@ def test_no_recompile_for_same_shapes(drill):
     before = _cache_sizes()
     ferrari_canny(c + 1e-3, n, com + 1e-3, mu=0.35).block_until_ready()
     ferrari_canny(c[:12], n[:12], com, mu=0.3).block_until_ready()  # pads to 16 as well
+    assert _cache_sizes() == before
+
+
+def test_compile_for_leaves_nothing_to_compile(drill):
+    """A batch size no other test uses (100 pads to 128), so the programs cannot be cached already."""
+    index = np.arange(100) % len(drill["contacts"])
+    c, n, com = drill["contacts"][index], drill["normals"][index], drill["com"]
+    compile_for(c[:1], n[:1], com, mu=0.31, size=100)
+    before = _cache_sizes()
+    ferrari_canny(c, n, com, mu=0.3).block_until_ready()
     assert _cache_sizes() == before
 
 
