@@ -112,6 +112,31 @@ def _rate(count: int, seconds: float) -> str:
     return f"{rate:,.0f}" if rate >= 100 else f"{rate:.3g}"
 
 
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _add_cpu_devices(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        help="CPU devices to split the batch over (default: one per core when JAX runs on the "
+        "CPU; 1 turns it off)",
+    )
+
+
+def _devices_text() -> str:
+    import jax
+
+    devices = jax.local_devices()
+    kind = devices[0].platform.upper() if devices[0].platform != "cpu" else "CPU"
+    return f"on {len(devices)} {kind} device{'s' if len(devices) > 1 else ''}"
+
+
 def _setup_jax(args: argparse.Namespace) -> None:
     import jax
 
@@ -123,6 +148,26 @@ def _setup_jax(args: argparse.Namespace) -> None:
     cache = os.environ.get("JAXGWS_CACHE_DIR", default)
     if cache and not jax.config.jax_compilation_cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache)
+
+
+def _setup_devices(args: argparse.Namespace) -> None:
+    """Set the CPU device count; first thing in a command, before anything runs JAX."""
+    import jax
+
+    # One XLA CPU device runs the solver's small batched kernels on about one core; one device per
+    # core runs the blocks of a batch concurrently (quality splits its batch over local devices).
+    # Only a fresh process can choose: the count is fixed once JAX has run anything.
+    count = getattr(args, "cpu_devices", None)
+    forced = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+    if count is None and (forced or not getattr(args, "_fresh_process", False)):
+        return
+    count = _cpu_count() if count is None else count
+    if count < 1:
+        raise CliError(f"--cpu-devices must be >= 1, got {count}")
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:
+        print("jaxgws: warning: JAX is already running; --cpu-devices ignored", file=sys.stderr)
 
 
 # --------------------------------------------------------------------------- grasp files
@@ -400,7 +445,7 @@ def write_results(path: str, q: np.ndarray, fc: np.ndarray, meta: dict[str, Any]
 
 
 class _StagedExact:
-    """The exact scorer on one device: ``quality`` on host arrays (see :func:`make_scorer`)."""
+    """The exact scorer: ``quality`` on host arrays, over all local devices (see make_scorer)."""
 
     def __init__(self, norm: str, torque_scale: float):
         self.norm, self.torque_scale = norm, torque_scale
@@ -429,30 +474,12 @@ class _StagedExact:
 def make_scorer(method: str, norm: str, torque_scale: float) -> Callable[..., tuple]:
     """``score(contacts, normals, com, mu) -> (q, force_closure)`` on flat batches (host arrays).
 
-    ``"exact"`` runs :func:`jaxgws.quality.quality` (compiled once per chunk size): on one device,
-    or on a CPU with forced host devices, in its staged form, which skips the descent for grasps a
-    seed already certifies as not force closure; across several accelerators, data-parallel with
-    :func:`jaxgws.sharding.sharded`. ``"cbf"`` and ``"qhull"`` call the reproduction paths as they
-    are (their force-closure flag is ``q > 0``).
+    ``"exact"`` runs :func:`jaxgws.quality.quality` (compiled once per chunk size) in its staged
+    form, which skips the descent for grasps a seed already certifies as not force closure, with
+    every block split over the local devices. ``"cbf"`` and ``"qhull"`` call the reproduction paths
+    as they are (their force-closure flag is ``q > 0``).
     """
     if method == "exact":
-        import jax
-        import jax.numpy as jnp
-
-        from jaxgws.quality import quality
-
-        devices = jax.local_devices()
-        if len(devices) > 1 and devices[0].platform != "cpu":
-            from jaxgws.sharding import sharded
-
-            def kernel(c, n, com, mu):
-                # Hard fingers: torsion is zero; passing it traced keeps quality's concrete-value
-                # checks off under this jit.
-                torsion = jnp.zeros_like(mu)
-                r = quality(c, n, com, mu=mu, norm=norm, torque_scale=torque_scale, torsion=torsion)
-                return r.q, r.force_closure
-
-            return sharded(kernel)
         return _StagedExact(norm, torque_scale)
     if method == "cbf":
         from jaxgws import cbf
@@ -562,11 +589,13 @@ def _configure_score(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
     p.add_argument("--timings-json", help="write the load/compile/compute/write seconds here")
+    _add_cpu_devices(p)
     p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)
 
 
 @command("score", "score grasps from a file (Ferrari-Canny Q and force closure)", _configure_score)
 def run_score(args: argparse.Namespace) -> int:
+    _setup_devices(args)
     t0 = time.perf_counter()
     out_ext = _suffix(args.output, RESULT_SUFFIXES, "the output")
     if out_ext == ".parquet" and not _have_pyarrow():
@@ -684,8 +713,8 @@ def run_score(args: argparse.Namespace) -> int:
     rate = f", {_rate(k, t_compute)} grasps/s" if t_compute > 0 and ran == len(starts) else ""
     _say(
         args,
-        f"scored {k} grasps ({int(fc.sum())} force closure) with --method {args.method}"
-        f"{rate}; wrote {args.output}",
+        f"scored {k} grasps ({int(fc.sum())} force closure) with --method {args.method} "
+        f"{_devices_text()}{rate}; wrote {args.output}",
     )
     return 0
 
@@ -770,10 +799,12 @@ def _configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--top", type=int, default=5, help="rows of the table (default 5)")
     p.add_argument("-o", "--output", default="demo.png", help="PNG of the best grasp")
     p.add_argument("--float32", action="store_true", help=argparse.SUPPRESS)
+    _add_cpu_devices(p)
 
 
 @command("demo", "sample, score and plot grasps on a bundled object", _configure_demo)
 def run_demo(args: argparse.Namespace) -> int:
+    _setup_devices(args)
     from jaxgws.mesh import load_mesh
     from jaxgws.sampling import sample_grasps
 
@@ -810,7 +841,7 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"{r:>4} {i:>6} {q[i]:>12.4e}  {'yes' if fc[i] else 'no'}")
     print(
         f"sampling {t_sample:.2f} s; compile {t_compile:.2f} s; scoring {t_score:.2f} s = "
-        f"{_rate(args.count, t_score)} grasps/s after compilation"
+        f"{_rate(args.count, t_score)} grasps/s after compilation, {_devices_text()}"
     )
     best = int(order[0])
     _plot_png(
@@ -867,6 +898,8 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 2
+    # Run as a program (not called from Python): JAX has not started, so its devices can be set.
+    args._fresh_process = argv is None
     try:
         return int(args._run(args))
     except CliError as err:

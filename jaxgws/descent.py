@@ -29,10 +29,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgws.support import combine, matrix_values
 
-_STEPS = 2.0 ** -jnp.arange(8)
+_STEPS = 2.0 ** -np.arange(8)  # NumPy: importing jaxgws must not start a JAX backend
 
 
 class DescentOptions(NamedTuple):

@@ -95,17 +95,36 @@ def _residual(z, c, B, states, norm):
     return jnp.concatenate([stationary, (u @ u - 1.0)[None], local.reshape(-1)])
 
 
+def _spd_solve(a: jax.Array, b: jax.Array, floor: jax.Array) -> jax.Array:
+    """``a^-1 b`` for a symmetric positive definite ``a`` ``(k, k)``, by Gauss-Jordan elimination.
+
+    No pivoting is needed for a positive definite matrix; pivots are floored at ``floor`` so that
+    rounding cannot produce a NaN. A rolled loop of rank-one updates: it compiles faster than
+    LAPACK's batched solve and runs within 10% of it, and it keeps the solver free of LAPACK, whose
+    batched CPU kernels block on XLA's thread pool and deadlock when several device programs run
+    at once on a few cores.
+    """
+    k = a.shape[0]
+    index = jnp.arange(k)
+
+    def eliminate(j, m):
+        row = m[j] / jnp.maximum(m[j, j], floor)
+        return jnp.where((index == j)[:, None], row[None, :], m - m[:, j][:, None] * row[None, :])
+
+    augmented = jnp.concatenate([a, b[:, None]], axis=1)
+    return jax.lax.fori_loop(0, k, eliminate, augmented)[:, k]
+
+
 def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:
     """Minimum-norm-like solution of ``a x = b`` by regularised normal equations.
 
     A batched SVD (``lstsq``) costs more than the whole Newton polish on CPU; the tiny ridge keeps
-    the normal equations solvable when the multipliers are not unique. Keep the solver's LAPACK
-    calls in one dependent chain: jaxlib's batched CPU kernels split their batch onto XLA's thread
-    pool and wait for it, so two independent ones running at once on a 2-core pool deadlock.
+    the normal equations solvable when the multipliers are not unique.
     """
     ata = a.T @ a
     ridge = 1e-12 * (jnp.trace(ata) + jnp.finfo(a.dtype).tiny)
-    return jnp.linalg.solve(ata + ridge * jnp.eye(a.shape[1], dtype=a.dtype), a.T @ b)
+    regular = ata + ridge * jnp.eye(a.shape[1], dtype=a.dtype)
+    return _spd_solve(regular, a.T @ b, ridge)
 
 
 def polish(
@@ -141,8 +160,7 @@ def polish(
     def step(z: jax.Array, _) -> tuple[jax.Array, None]:
         r = residual(z)
         # Least squares rather than a plain solve: tied duplicates (equal contacts) make the
-        # system singular. One batched LAPACK call per step, never two independent ones (see
-        # _least_squares).
+        # system singular.
         dz = _least_squares(jax.jacfwd(residual)(z), r)
         dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
         # Keep each step local: the states are only valid near u0.

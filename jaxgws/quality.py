@@ -19,6 +19,7 @@ value is re-evaluated differentiably, so ``jax.grad`` needs no differentiation t
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -203,8 +204,8 @@ def _value_flat(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
     return jax.vmap(one)(grasp, u)
 
 
-REFINE_BLOCK = 256  # grasps per descent call: one compiled program whatever the open count
-SEED_BLOCK = 1024  # grasps per seed call: bounds the memory of the seed scoring
+REFINE_BLOCK = 256  # grasps per device per descent call: one program whatever the open count
+SEED_BLOCK = 1024  # grasps per device per seed call: bounds the memory of the seed scoring
 
 
 def _pow2(size: int) -> int:
@@ -241,33 +242,89 @@ def _in_blocks(fn, arrays: tuple, block: int) -> tuple:
     return tuple(np.concatenate(ys) for ys in zip(*parts, strict=True))
 
 
-def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+class _Stages:
+    """The staged solver's three programs (seed, refine, value) on ``devices``, in fixed blocks.
+
+    On one device the jitted programs run as they are. On several, each block is split evenly
+    over a 1-D mesh and every device runs the single-device program on its share
+    (:mod:`jaxgws.sharding`), concurrently: the solver makes no LAPACK call, so forced CPU devices
+    are safe to run at once too, and each of them gets a core. Inputs and outputs are NumPy arrays.
+    """
+
+    def __init__(self, norm: str, soft: bool, options: SolverOptions, devices: tuple):
+        self.norm, self.soft, self.options, self.devices = norm, soft, options, devices
+        self.sharded: list = []  # the ShardedBatchFn of each stage, when there are several devices
+        self._seed = self._place(lambda g: _seed_flat(g, norm, soft, options))
+        self._refine = self._place(lambda g, s: (_refine_flat(g, s, norm, soft, options),))
+        self._value = self._place(lambda g, u: (_value_flat(g, u, norm, soft),))
+
+    def _place(self, fn):
+        if len(self.devices) == 1:
+            (device,) = self.devices
+            return lambda g, *rest: fn(*jax.device_put((g, *rest), device))
+        from jaxgws.sharding import sharded
+
+        width = len(Grasp._fields)
+        # Concurrent even on CPU devices: safe without LAPACK (see the class docstring).
+        run = sharded(
+            lambda *xs: fn(Grasp(*xs[:width]), *xs[width:]), devices=self.devices, serial=False
+        )
+        self.sharded.append(run)
+        return lambda g, *rest: run(*g, *rest)
+
+    def block(self, size: int, per_device: int) -> int:
+        """Rows per call for a batch of ``size``: ``per_device`` (or fewer) on every device."""
+        count = len(self.devices)
+        return count * min(_pow2(-(-size // count)), per_device)
+
+    def seed(self, grasp: Grasp, size: int) -> tuple:
+        # Blocks bound memory: the seeds' (block, ~1300 directions, n) values dominate it otherwise.
+        return _in_blocks(self._seed, (grasp,), self.block(size, SEED_BLOCK))
+
+    def refine(self, grasp: Grasp, seeds: np.ndarray, size: int) -> np.ndarray:
+        # The block size follows the whole batch, not the open count: one program per chunk size.
+        return _in_blocks(self._refine, (grasp, seeds), self.block(size, REFINE_BLOCK))[0]
+
+    def value(self, grasp: Grasp, u: np.ndarray, size: int) -> np.ndarray:
+        return _in_blocks(self._value, (grasp, u), self.block(size, SEED_BLOCK))[0]
+
+
+@functools.lru_cache(maxsize=32)
+def _stages(norm: str, soft: bool, options: SolverOptions, devices: tuple) -> _Stages:
+    return _Stages(norm, soft, options, devices)
+
+
+def _device_list(devices) -> tuple:
+    if devices is None:
+        return tuple(jax.local_devices())
+    devices = tuple(devices)
+    if not devices or not all(isinstance(d, jax.Device) for d in devices):
+        raise TypeError(f"devices must be a non-empty sequence of jax.Device, got {devices!r}")
+    return devices
+
+
+def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, devices: tuple):
     """``(q, u, closure)`` of a flat batch, descending only on the grasps the seeds leave open.
 
     Most candidate grasps sampled on a mesh are not force closure, and for nearly all of them some
     seed already has support value 0 (up to ``force_closure_tol``): that seed certifies Q = 0. Those
     grasps are dropped on the host before the expensive descent, which runs on the rest only, in
-    blocks of a fixed size so that one program serves any number of open grasps.
+    blocks of a fixed size so that one program serves any number of open grasps. Traced inputs
+    (grad, jit, vmap) run the whole solve as one program on the caller's device instead.
     """
     size = grasp.mu.shape[0]
     if _is_traced(grasp):
         q, u, closure = _quality_flat(_pad_rows(grasp, size), norm, soft, options)
         return q[:size], u[:size], closure[:size]
+    stages = _stages(norm, soft, options, devices)
     # Host-side gathers in NumPy: indexing device arrays would compile a program per shape.
     grasp = jax.tree_util.tree_map(np.asarray, grasp)
-    # Seeds in blocks too: their (block, ~1300 directions, n) values dominate memory otherwise.
-    seeds, u, value = _in_blocks(
-        lambda g: _seed_flat(g, norm, soft, options), (grasp,), min(_pow2(size), SEED_BLOCK)
-    )
+    seeds, u, value = stages.seed(grasp, size)
     open_ = np.flatnonzero(~(value <= options.force_closure_tol))
     if open_.size:
         sub = jax.tree_util.tree_map(lambda x: x[open_], (grasp, seeds))
-        # The block size follows the whole batch, not the open count: one program per chunk size.
-        block = min(_pow2(size), REFINE_BLOCK)
-        (u[open_],) = _in_blocks(
-            lambda g, s: (_refine_flat(g, s, norm, soft, options),), sub, block
-        )
-    q = np.asarray(_value_flat(_pad_rows(grasp, size), _pad_rows(u, size), norm, soft))[:size]
+        u[open_] = stages.refine(*sub, size)
+    q = stages.value(grasp, u, size)
     closure = q > options.force_closure_tol
     return jnp.asarray(np.where(closure, q, 0.0)), jnp.asarray(u), jnp.asarray(closure)
 
@@ -282,6 +339,7 @@ def compile_for(
     norm: str = "linf",
     torque_scale: ArrayLike = 1.0,
     options: SolverOptions | None = None,
+    devices: Sequence[jax.Device] | None = None,
 ) -> None:
     """Compile, by running them once, the programs :func:`quality` uses on ``size`` grasps like these.
 
@@ -289,18 +347,13 @@ def compile_for(
     repeated. For callers that time compilation apart from scoring (the CLI, benchmarks).
     """
     options = SolverOptions() if options is None else options
+    stages = _stages(norm, False, options, _device_list(devices))
     grasp = _hard_grasp(contacts, normals, com, mu, torque_scale).flatten()
     one = jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], grasp)
-    full = _pad_rows(one, 1, _pow2(size))
-    seeds = np.asarray(
-        _seed_flat(_pad_rows(one, 1, min(_pow2(size), SEED_BLOCK)), norm, False, options)[0]
-    )
-    block = min(_pow2(size), REFINE_BLOCK)
-    g, s = _pad_rows((one, seeds[:1]), 1, block)
-    jax.block_until_ready(_refine_flat(g, s, norm, False, options))
-    u = np.zeros((_pow2(size), 6), seeds.dtype)
-    u[:, 0] = 1.0
-    jax.block_until_ready(_value_flat(full, u, norm, False))
+    seeds, u, _ = stages.seed(one, size)
+    # One open grasp compiles the refine program of the block size a batch of ``size`` uses.
+    stages.refine(one, seeds, size)
+    stages.value(one, u, size)
 
 
 def _hard_grasp(contacts, normals, com, mu, torque_scale) -> Grasp:
@@ -320,6 +373,7 @@ def quality(
     torsion: ArrayLike = 0.0,
     method: str = "exact",
     options: SolverOptions | None = None,
+    devices: Sequence[jax.Device] | None = None,
 ) -> QualityResult:
     """Ferrari–Canny quality with its minimising direction, for any batch shape ``B``.
 
@@ -337,6 +391,8 @@ def quality(
         formulation, a relaxation kept for reproduction) or ``"qhull"`` (the paper's Qhull-8 baseline,
         CPU, L-inf/L1 with an 8-sided pyramid).
       options: solver options for ``method="exact"``.
+      devices: devices the batch is split over (default: all local devices). Concrete inputs
+        only: under ``jit``/``grad``/``vmap`` the solve runs where the caller's program runs.
 
     Returns:
       :class:`QualityResult` with fields of batch shape ``B``.
@@ -356,7 +412,7 @@ def quality(
     options = SolverOptions() if options is None else options
     if not soft:
         grasp = grasp._replace(torsion=jnp.zeros_like(grasp.torsion))
-    q, u, closure = _solve_flat(grasp.flatten(), norm, soft, options)
+    q, u, closure = _solve_flat(grasp.flatten(), norm, soft, options, _device_list(devices))
     return QualityResult(q.reshape(batch), u.reshape(batch + (6,)), closure.reshape(batch))
 
 
@@ -372,6 +428,7 @@ def ferrari_canny(
     torsion: ArrayLike = 0.0,
     method: str = "exact",
     options: SolverOptions | None = None,
+    devices: Sequence[jax.Device] | None = None,
 ) -> jax.Array:
     """Ferrari–Canny Q with the batch shape ``B`` of the input; see :func:`quality`.
 
@@ -389,6 +446,7 @@ def ferrari_canny(
         torsion=torsion,
         method=method,
         options=options,
+        devices=devices,
     ).q
 
 

@@ -16,13 +16,14 @@ How the slices run:
   single-device one on its slice. (A plain ``jit`` over ``NamedSharding`` inputs lets the SPMD
   partitioner insert collectives: it all-gathers the whole batch before every ``lax.top_k`` of the
   exact solver.)
-* CPU with several devices: the slices run one after another, with one executable, on the mesh's
-  first device. Forced host devices (``--xla_force_host_platform_device_count``) share one
-  intra-op thread pool, and jaxlib's batched LAPACK kernels (the SVD behind ``jnp.linalg.lstsq``)
-  split their batch onto that same pool and block until it is done: when every pool thread is
-  such a blocked kernel of a concurrently running device program (2 devices on 2 cores), nothing
-  is left to run the work and the process deadlocks (jax 0.10.2). Results are the same; only the
-  concurrency is given up, which shared host cores could not offer safely anyway.
+* CPU with several devices: by default the slices run one after another, with one executable, on
+  the mesh's first device. Forced host devices (``jax_num_cpu_devices``) share one intra-op
+  thread pool, and jaxlib's batched LAPACK kernels (the SVD behind ``jnp.linalg.lstsq``, LU
+  behind ``solve``) split their batch onto that same pool and block until it is done: when every
+  pool thread is such a blocked kernel of a concurrently running device program (2 devices on 2
+  cores), nothing is left to run the work and the process deadlocks (jax 0.10.2). Functions that
+  make no LAPACK call, such as the exact solver, pass ``serial=False`` and run concurrently: each
+  device program then gets a core of its own.
 
 Multi-host: every process runs on its own local devices; split the batch between processes with
 :func:`process_slice` (see the README's "Several machines" section).
@@ -92,16 +93,19 @@ class ShardedBatchFn:
     scored by the program a single device runs on an array of the slice's shape, so results are
     bit for bit those of ``sharded(fn, devices=[d])`` applied slice by slice.
 
-    ``serial`` is true on a CPU mesh of several devices: the slices then run one after another on
-    the first device (see the module docstring: concurrent CPU device programs can deadlock).
+    ``serial``: run the slices one after another on the first device. By default true on a CPU
+    mesh of several devices, where concurrent programs that call LAPACK can deadlock (see the
+    module docstring); pass ``serial=False`` for functions known to make no LAPACK call.
     """
 
-    def __init__(self, fn: Callable[..., Any], mesh: Mesh):
+    def __init__(self, fn: Callable[..., Any], mesh: Mesh, *, serial: bool | None = None):
         self.fn = fn
         self.mesh = mesh
         self.sharding = NamedSharding(mesh, PartitionSpec(AXIS))
         devices = list(mesh.devices.flat)
-        self.serial = len(devices) > 1 and any(d.platform == "cpu" for d in devices)
+        if serial is None:
+            serial = len(devices) > 1 and any(d.platform == "cpu" for d in devices)
+        self.serial = bool(serial) and len(devices) > 1
         self._device = devices[0]
         self._jit = jax.jit(fn) if self.serial else jax.jit(_shard_map(fn, mesh))
         self._compiled: dict[tuple, Any] = {}
@@ -169,10 +173,16 @@ class ShardedBatchFn:
 
 
 def sharded(
-    fn: Callable[..., Any], *, devices: Sequence[jax.Device] | None = None
+    fn: Callable[..., Any],
+    *,
+    devices: Sequence[jax.Device] | None = None,
+    serial: bool | None = None,
 ) -> ShardedBatchFn:
-    """Wrap a batched ``fn`` to run data-parallel over ``devices`` (default: all local ones)."""
-    return ShardedBatchFn(fn, batch_mesh(devices))
+    """Wrap a batched ``fn`` to run data-parallel over ``devices`` (default: all local ones).
+
+    ``serial``: see :class:`ShardedBatchFn` (default: serial on a CPU mesh of several devices).
+    """
+    return ShardedBatchFn(fn, batch_mesh(devices), serial=serial)
 
 
 def shard_batch(

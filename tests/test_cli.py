@@ -79,6 +79,7 @@ def test_sample_then_score_npz(tmp_path, banana, grasps, expected):
     run = _run("score", "g.npz", "--chunk", 12, "-o", "r.npz", cwd=tmp_path)
     assert run.returncode == 0, run.stderr
     assert "scored 24 grasps" in run.stderr
+    assert "CPU device" in run.stderr
     assert not (tmp_path / "r.npz.partial").exists()
     with np.load(tmp_path / "r.npz") as d:
         _check_close(d["q"], d["force_closure"], expected)
@@ -89,8 +90,9 @@ def test_score_csv_round_trip(tmp_path, banana, grasps, expected):
     header = (tmp_path / "g.csv").read_text().splitlines()[0]
     assert header.startswith("p0x,p0y,p0z,n0x,n0y,n0z,p1x")
     run = _run("score", "g.csv", "--mesh", "011_banana", "--mu", MU, "--chunk", 12, "-o", "r.csv",
-               cwd=tmp_path)  # fmt: skip
+               "--cpu-devices", 2, cwd=tmp_path)  # fmt: skip
     assert run.returncode == 0, run.stderr
+    assert "on 2 CPU devices" in run.stderr  # each chunk split over two concurrent devices
     lines = (tmp_path / "r.csv").read_text().splitlines()
     assert lines[0] == "index,q,force_closure" and len(lines) == 25
     table = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])

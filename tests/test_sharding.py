@@ -70,7 +70,7 @@ _TWO_DEVICES = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.mesh import load_mesh
-    from jaxgws.quality import quality
+    from jaxgws.quality import SolverOptions, _stages, quality
     from jaxgws.sampling import sample_grasps
     from jaxgws.sharding import _shard_map, sharded
     from test_sharding import _batch, _support_fn
@@ -83,30 +83,41 @@ _TWO_DEVICES = textwrap.dedent(
     a, b = two(c, n, mu), one(c, n, mu)
     assert all(np.array_equal(a[k], b[k]) for k in a)
 
-    # The exact solver (LAPACK SVD, top_k, loops): it used to deadlock on two CPU devices. Each
-    # device's slice must give bit for bit what one device gives on that slice.
+    # A function that may call LAPACK runs its slices one after another on a CPU mesh: jaxlib's
+    # batched CPU LAPACK kernels deadlock two concurrent device programs on a 2-core pool.
+    assert sharded(_support_fn).serial and not sharded(_support_fn, serial=False).serial
+
+    # quality splits its own batch over both devices and runs them concurrently (the solver makes
+    # no LAPACK call). Each device scores its half of every block with the program one device runs
+    # on a batch of that size, compiled under shard_map: equal to one device's result on the two
+    # halves up to rounding (1e-15 measured).
     m = load_mesh("035_power_drill", com="points")
-    g = sample_grasps(m, 4, 16, seed=0)
-    c, n = g.contacts[8:], g.normals[8:]  # two of these eight are force closure
+    g = sample_grasps(m, 4, 32, seed=0)
+    c, n = g.contacts[:16], g.normals[:16]
     com = np.asarray(m.vertices).mean(0)
+    both = quality(c, n, com, mu=0.3)
+    first = jax.devices()[:1]
+    halves = [quality(c[s], n[s], com, mu=0.3, devices=first) for s in (slice(0, 8), slice(8, 16))]
+    for one in (halves, [quality(c, n, com, mu=0.3, devices=first)]):
+        np.testing.assert_allclose(both.q, np.concatenate([h.q for h in one]), rtol=1e-12, atol=0)
+        assert np.array_equal(both.force_closure, np.concatenate([h.force_closure for h in one]))
+        u = np.concatenate([h.direction for h in one])  # unique for force-closure grasps only
+        np.testing.assert_allclose(both.direction[both.q > 0], u[both.q > 0], atol=1e-6)
+    assert 2 <= np.count_nonzero(both.q > 0) <= 14, both.q  # both stages ran, on mixed blocks
+    stages = _stages("linf", False, SolverOptions(), tuple(jax.devices()))
+    assert [(r.n_devices, r.serial) for r in stages.sharded] == [(2, False)] * 3
 
     def exact(c, n):
         r = quality(c, n, com, mu=0.3)
         return r.q, r.direction
 
-    two, one = sharded(exact), sharded(exact, devices=jax.devices()[:1])
-    assert two.serial and not one.serial
-    q2, u2 = two(c, n)
-    halves = [one(c[s], n[s]) for s in (slice(0, 4), slice(4, 8))]
-    assert np.array_equal(q2, np.concatenate([h[0] for h in halves]))
-    assert np.array_equal(u2, np.concatenate([h[1] for h in halves]))
-    assert q2.shape == (8,) and np.count_nonzero(q2 > 0) == 2, q2
-
+    two = sharded(exact)
     # The one-program form used off CPU: shard_map leaves no collective in the exact solver
     # (plain jit over NamedSharding inputs all-gathers the batch before every lax.top_k).
     spec = jax.ShapeDtypeStruct(c.shape, c.dtype, sharding=two.sharding)
     hlo = jax.jit(_shard_map(exact, two.mesh)).lower(spec, spec).compile().as_text()
     assert not re.search(r"all-gather|all-reduce|collective-permute|all-to-all", hlo)
+    assert "lapack" not in hlo.lower()  # what makes the concurrent CPU runs above safe
     print("OK")
     """
 )
@@ -127,3 +138,20 @@ def test_two_cpu_devices_give_identical_results():
     )
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.startswith("OK")
+
+
+def test_importing_jaxgws_leaves_the_device_count_free():
+    # Users (and `jaxgws score`) set jax_num_cpu_devices after importing the package; that only
+    # works while no module has created an array at import time.
+    code = (
+        "import jax, pkgutil, importlib, jaxgws\n"
+        "for m in pkgutil.iter_modules(jaxgws.__path__):  # not __main__: it runs the CLI\n"
+        "    if m.name != '__main__':\n"
+        "        importlib.import_module('jaxgws.' + m.name)\n"
+        "jax.config.update('jax_num_cpu_devices', 2)\n"
+        "assert len(jax.devices()) == 2\n"
+    )
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
