@@ -15,6 +15,9 @@ Per object:
   candidates with exact Q = 0 from the same draw, certified too: a certified Q > 0 among them is a
   force-closure grasp the solver missed. Non-FC grasps (certified Q = 0) are counted with exact
   q == 0.0 exactly.
+- ``--cpu-devices`` (default: one per core): the process's CPU devices; ``ferrari_canny`` splits
+  each batch over all of them and runs them concurrently. Throughput is timed on all devices and,
+  in the same run, on one (``devices=`` the first).
 - throughput of ``ferrari_canny`` on the ``--batch`` candidates (FC or not; the solver skips the
   descent for grasps a seed certifies as Q = 0) and on ``--batch`` FC grasps only (the pool's FC
   grasps repeated), after compilation:
@@ -82,6 +85,9 @@ def parse(argv):
     p.add_argument("--skip-qhull-n5", action="store_true", help="no Qhull-8 for 5 contacts")
     p.add_argument("--float32", action="store_true", help="also report float32")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--cpu-devices", type=int, default=len(os.sched_getaffinity(0)), help="default: cores"
+    )
     p.add_argument("--quick", action="store_true", help="small sizes for a smoke run")
     p.add_argument("--out", default=str(OUT), help="Markdown result file")
     p.add_argument("--note", default="", help="free text added to the result file")
@@ -122,10 +128,11 @@ def machine() -> dict:
         "python": platform.python_version(),
         "load": " ".join(f"{x:.2f}" for x in os.getloadavg()),
         "package": str(pathlib.Path(jaxgws.__file__).parent),
+        "devices": len(jax.local_devices()),
     }
 
 
-def exact(contacts, normals, com, dtype):
+def exact(contacts, normals, com, dtype, devices=None):
     """Exact Q as a NumPy array, computed in ``dtype`` (blocks until done)."""
     q = ferrari_canny(
         jnp.asarray(contacts, dtype),
@@ -133,19 +140,20 @@ def exact(contacts, normals, com, dtype):
         jnp.asarray(com, dtype),
         mu=jnp.asarray(MU, dtype),
         torque_scale=jnp.asarray(TORQUE_SCALE, dtype),
+        devices=devices,
     )
     return np.asarray(jax.block_until_ready(q)).astype(np.float64)
 
 
-def throughput(contacts, normals, com, dtype, repeats):
+def throughput(contacts, normals, com, dtype, repeats, devices=None):
     """(first-call seconds, median seconds, q) of one batched call."""
     t0 = time.perf_counter()
-    q = exact(contacts, normals, com, dtype)
+    q = exact(contacts, normals, com, dtype, devices)
     first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        exact(contacts, normals, com, dtype)
+        exact(contacts, normals, com, dtype, devices)
         times.append(time.perf_counter() - t0)
     return first, float(np.median(times)), q
 
@@ -219,14 +227,19 @@ def run_object(name, args, failures, worker):
 
     # Throughput batch (first candidate batch), float64.
     g = sample_grasps(mesh, n, args.batch, method="uniform", seed=rng)
-    first, med, q = throughput(g.contacts, g.normals, com, jnp.float64, args.repeats)
+    sample = (g.contacts, g.normals, com)
+    first, med, q = throughput(*sample, jnp.float64, args.repeats)
     res = {"name": name, "n": n, "batch": args.batch, "first": first, "median": med}
     res["rate"] = args.batch / med
     print(
         f"float64 batch {args.batch}: first call {first:.2f} s, median {med:.3f} s, "
-        f"{res['rate']:.0f} grasps/s",
+        f"{res['rate']:.0f} grasps/s on {len(jax.local_devices())} devices",
         flush=True,
     )
+    one = jax.local_devices()[:1]
+    if len(jax.local_devices()) > 1:
+        res["rate_1"] = args.batch / throughput(*sample, jnp.float64, args.repeats, one)[1]
+        print(f"  on one device: {res['rate_1']:.0f} grasps/s", flush=True)
     if args.float32:
         f32 = throughput(g.contacts, g.normals, com, jnp.float32, args.repeats)
         res["f32_first"], res["f32_median"] = f32[0], f32[1]
@@ -263,9 +276,13 @@ def run_object(name, args, failures, worker):
     fc_all = np.flatnonzero(q > 0)
     if len(fc_all):
         rows = np.resize(fc_all, args.batch)
-        f_fc, m_fc, _ = throughput(contacts[rows], normals[rows], com, jnp.float64, args.repeats)
+        fc = (contacts[rows], normals[rows], com)
+        f_fc, m_fc, _ = throughput(*fc, jnp.float64, args.repeats)
         res["rate_fc"], res["median_fc"] = args.batch / m_fc, m_fc
         print(f"float64 batch {args.batch}, FC only: {res['rate_fc']:.0f} grasps/s", flush=True)
+        if len(jax.local_devices()) > 1:
+            res["rate_fc_1"] = args.batch / throughput(*fc, jnp.float64, args.repeats, one)[1]
+            print(f"  on one device: {res['rate_fc_1']:.0f} grasps/s", flush=True)
     else:
         res["rate_fc"], res["median_fc"] = np.nan, np.nan
 
@@ -429,14 +446,20 @@ def table(results, args, info) -> str:
         )
     row("exact Q > 0 but certified 0 (false FC)", [str(r["false_fc"]) for r in results])
     row("exact Q = 0 but certified FC (missed FC)", [str(r["missed_fc"]) for r in results])
+    devices = f"{info['devices']} CPU device{'s' if info['devices'] > 1 else ''}"
     row(
-        f"float64 throughput, batch {args.batch} sampled candidates (grasps/s)",
+        f"float64 throughput, batch {args.batch} sampled candidates, {devices} (grasps/s)",
         [f"{r['rate']:.0f}" for r in results],
     )
     row(
-        f"float64 throughput, batch {args.batch} FC grasps only (grasps/s)",
+        f"float64 throughput, batch {args.batch} FC grasps only, {devices} (grasps/s)",
         [fmt(r["rate_fc"], ".0f") for r in results],
     )
+    if "rate_1" in results[0]:
+        row(
+            "float64 throughput on one device, sampled / FC only (grasps/s)",
+            [f"{r['rate_1']:.0f} / {fmt(r.get('rate_fc_1', np.nan), '.0f')}" for r in results],
+        )
     row(
         "float64 batch time median / first call (s)",
         [f"{r['median']:.2f} / {r['first']:.1f}" for r in results],
@@ -460,7 +483,10 @@ def table(results, args, info) -> str:
         "certified_q per grasp, median non-FC (ms)",
         [f"{r['cert_time_nonfc'] * 1e3:.1f}" for r in results],
     )
-    row("speed-up vs certified_q (per grasp)", [f"{r['cert_ratio']:.0f}x" for r in results])
+    row(
+        f"speed-up vs certified_q (per grasp; exact on {devices}, certified_q on one core)",
+        [f"{r['cert_ratio']:.0f}x" for r in results],
+    )
     row(
         "Qhull-8 L-inf per grasp, median (s) [grasps]",
         [f"{fmt(r['qhull_time'], '.2f')} [{r['qhull_k']}]" for r in results],
@@ -521,6 +547,8 @@ def save(results, args, info, failures, final):
 
 def main(argv=None):
     args = parse(sys.argv[1:] if argv is None else argv)
+    # Before anything runs JAX: the device count is fixed once a backend starts.
+    jax.config.update("jax_num_cpu_devices", args.cpu_devices)
     info = machine()
     print(
         f"{info['date']}: nproc {info['nproc']}, {info['cpu']}, jax {info['jax']} "

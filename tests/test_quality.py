@@ -286,6 +286,12 @@ BAD = [
 ]
 
 
+@pytest.mark.parametrize("devices", [[], ["cpu"], [0], "cpu"])
+def test_bad_devices_raise(devices):
+    with pytest.raises(TypeError, match="devices must be a non-empty sequence of jax.Device"):
+        ferrari_canny(np.eye(4, 3), -np.eye(4, 3) + 0.1, np.zeros(3), mu=0.3, devices=devices)
+
+
 @pytest.mark.parametrize(("change", "message"), BAD)
 def test_bad_input_raises(change, message):
     args = dict(
