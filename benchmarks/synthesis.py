@@ -5,11 +5,10 @@ For each object (banana 3 contacts, power drill 4, bleach cleanser 5; mu = 0.3, 
 - **synthesis**: ``jaxgws.synthesis.optimize`` from ``batch`` uniform random starts for ``steps``
   steps; share of grasps that end force closure, median and best exact Q (re-scored with
   ``jaxgws.quality.ferrari_canny``), wall time (compilation included, and reported apart).
-- **sampling**: ``batch * steps`` antipodal candidates (``jaxgws.sampling.sample_grasps``), each
-  screened with the signed surrogate (``jaxgws.surrogate.signed_quality``, a cheap multistart
-  descent: an upper bound on Q), the ``batch`` (``--exact-top``) best re-scored exactly; best
-  exact Q among them. The screen overestimates sharp minima, so the best sample may hide outside
-  the re-scored top: raise ``--exact-top`` (exact scoring costs about 20 ms per grasp on a CPU).
+- **sampling**: ``batch * steps`` antipodal candidates (``jaxgws.sampling.sample_grasps``), every
+  one scored with the exact ``ferrari_canny``; the best exact Q among them. (Scoring them all
+  exactly costs less than the optimisation; earlier runs screened with the surrogate and re-scored
+  only its top ``batch``, which missed the best samples where the screen overestimates Q.)
 
 Targets: >= 90% of optimised grasps end force closure, and the median optimised Q exceeds the best
 sampled Q. Run: ``python benchmarks/synthesis.py [--batch 256 --steps 300 --objects ...]``.
@@ -32,14 +31,13 @@ import numpy as np  # noqa: E402
 from jaxgws.mesh import load_mesh  # noqa: E402
 from jaxgws.quality import ferrari_canny  # noqa: E402
 from jaxgws.sampling import sample_grasps  # noqa: E402
-from jaxgws.surrogate import signed_quality  # noqa: E402
 from jaxgws.synthesis import optimize  # noqa: E402
 
 OBJECTS = {"011_banana": 3, "035_power_drill": 4, "021_bleach_cleanser": 5}
 MU = 0.3
 
 
-def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int) -> dict:
+def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int, restarts: int) -> dict:
     marks = []
     start = time.perf_counter()
     res = optimize(
@@ -49,6 +47,7 @@ def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int) -> dict:
         steps=steps,
         mu=MU,
         seed=seed,
+        restarts=restarts,
         callback=lambda done, v: (
             marks.append((done, time.perf_counter() - start)),
             print(f"  step {done}: {time.perf_counter() - start:.0f} s", flush=True),
@@ -69,29 +68,23 @@ def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int) -> dict:
     }
 
 
-def run_sampling(mesh, n: int, count: int, keep: int, seed: int, chunk: int = 4096) -> dict:
+def run_sampling(mesh, n: int, count: int, seed: int, chunk: int = 4096) -> dict:
     start = time.perf_counter()
     s = sample_grasps(mesh, n, count, method="antipodal", seed=seed, mu=MU)
     t_sample = time.perf_counter() - start
-    screen = np.empty(count)
-    for lo in range(0, count, chunk):
+    q = np.empty(count)
+    for lo in range(0, count, chunk):  # every candidate scored exactly, in chunks of one size
         hi = min(lo + chunk, count)
-        pad = chunk - (hi - lo)  # fixed chunk shape: one compilation
-        c = np.concatenate([s.contacts[lo:hi], np.repeat(s.contacts[hi - 1 : hi], pad, 0)])
-        nr = np.concatenate([s.normals[lo:hi], np.repeat(s.normals[hi - 1 : hi], pad, 0)])
-        v = signed_quality(c, nr, mesh.com, mu=MU, starts=8, iters=60, seed=lo).value
-        screen[lo:hi] = np.asarray(v)[: hi - lo]
-    t_screen = time.perf_counter() - start - t_sample
-    top = np.argsort(-screen)[:keep]
-    q = np.asarray(ferrari_canny(s.contacts[top], s.normals[top], mesh.com, mu=MU))
+        q[lo:hi] = np.asarray(ferrari_canny(s.contacts[lo:hi], s.normals[lo:hi], mesh.com, mu=MU))
     wall = time.perf_counter() - start
     return {
         "candidates": count,
-        "screened_force_closure": float(np.mean(screen > 0)),
+        "force_closure": float(np.mean(q > 0)),
         "best_q": float(q.max()),
-        "median_q_of_top": float(np.median(q)),
+        "median_q": float(np.median(q)),
+        "median_q_force_closure": float(np.median(q[q > 0])) if np.any(q > 0) else 0.0,
         "sample_s": t_sample,
-        "screen_s": t_screen,
+        "score_s": wall - t_sample,
         "wall_s": wall,
     }
 
@@ -102,26 +95,23 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--objects", nargs="*", default=list(OBJECTS))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--restarts", type=int, default=8, help="optimize(restarts=...), default 8")
     ap.add_argument("--no-sampling", action="store_true")
-    ap.add_argument(
-        "--exact-top",
-        type=int,
-        default=0,
-        help="sampled candidates re-scored exactly, best by the screen (default: batch)",
-    )
     ap.add_argument("--no-synthesis", action="store_true")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
-    results = {"batch": args.batch, "steps": args.steps, "mu": MU, "devices": str(jax.devices())}
+    results = {"batch": args.batch, "steps": args.steps, "restarts": args.restarts, "mu": MU}
+    results["devices"] = str(jax.devices())
     for name in args.objects:
         n = OBJECTS[name]
         mesh = load_mesh(name)
         row = {"contacts": n}
         if not args.no_synthesis:
-            row["synthesis"] = run_synthesis(mesh, n, args.batch, args.steps, args.seed)
+            row["synthesis"] = run_synthesis(
+                mesh, n, args.batch, args.steps, args.seed, args.restarts
+            )
         if not args.no_sampling:
-            keep = args.exact_top or args.batch
-            row["sampling"] = run_sampling(mesh, n, args.batch * args.steps, keep, args.seed + 1)
+            row["sampling"] = run_sampling(mesh, n, args.batch * args.steps, args.seed + 1)
             if "synthesis" in row:
                 row["median_optimised_beats_best_sampled"] = (
                     row["synthesis"]["median_q"] > row["sampling"]["best_q"]
@@ -130,6 +120,8 @@ def main() -> None:
         print(name, json.dumps(row, indent=1), flush=True)
         os.makedirs(args.out, exist_ok=True)
         name_out = "synthesis.json" if not args.no_synthesis else "synthesis_sampling.json"
+        if args.restarts != 8 and not args.no_synthesis:
+            name_out = f"synthesis_restarts{args.restarts}.json"
         with open(os.path.join(args.out, name_out), "w") as fh:
             json.dump(results, fh, indent=1)
 

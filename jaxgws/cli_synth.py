@@ -55,6 +55,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--reseed-starts", type=int, default=16,
         help="fresh random directions per grasp every 5 steps (default 16)",
     )  # fmt: skip
+    p.add_argument(
+        "--restarts", type=int, default=8,
+        help="times the worst quarter of the batch restarts from the best grasps (0: never; "
+        "default 8)",
+    )  # fmt: skip
     p.add_argument("--keep", type=int, default=1, help="best grasps written (default 1)")
     p.add_argument("-o", "--output", default="best.npz", help="output .npz (default best.npz)")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG figures")
@@ -177,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
             normals=args.normals,
             exact_every=args.exact_every,
             reseed_starts=args.reseed_starts,
+            restarts=args.restarts,
             chunk=20,
             callback=callback,
         )

@@ -64,7 +64,8 @@ class SynthesisResult(NamedTuple):
       q: ``(batch,)`` Ferrari–Canny Q of the final grasps, re-scored with the exact solver.
       force_closure: ``(batch,)`` bool, whether the final grasp is force closure.
       q_history: ``(steps, batch)`` surrogate ``S`` at the start of each step (``= Q`` up to the
-        tracking accuracy on force-closure grasps, ``< 0`` outside force closure).
+        tracking accuracy on force-closure grasps, ``< 0`` outside force closure); a row that
+        ``restarts`` replaced continues from its parent's value.
       surrogate: ``(batch,)`` surrogate at the start of the last step (``q_history[-1]``).
       feasible: ``(batch,)`` bool, whether the final grasp meets ``min_distance`` and ``region``
         (to 1e-9 m).
@@ -301,6 +302,48 @@ def _make_step(optimizer: optax.GradientTransformation, surf, prm, cfg):
     return step
 
 
+@functools.partial(jax.jit, static_argnums=(3,))
+def _jitter(contacts, faces, key, cfg: _Config, surf, prm: _Params):
+    """Contacts ``(k, n, 3)`` moved by one step length in random tangent directions, on the mesh."""
+    normals = jax.vmap(lambda c, f: _normals_of(c, f, surf, cfg.normals))(contacts, faces)
+    kick = prm.max_step * jax.random.normal(key, contacts.shape, contacts.dtype)
+    return jax.vmap(_move, in_axes=(0, 0, 0, 0, None, None, None))(
+        contacts, faces, kick, normals, surf, prm, cfg
+    )
+
+
+def _restart(state: _State, values: np.ndarray, fraction: float, cfg, surf, prm) -> _State:
+    """Replace the worst ``fraction`` of the batch by jittered copies of the best grasps.
+
+    Gradient ascent of Q ends in the local maximum of its start's basin, and most uniform starts lie
+    in poor basins. A clone takes its parent's contacts (moved by one step), tracked directions and
+    optimiser moments, and goes on climbing from there: the batch's budget moves from hopeless
+    starts to the promising ones (the resampling step of a particle method).
+    """
+    batch = values.shape[0]
+    count = min(int(fraction * batch), batch // 2)
+    if count == 0:
+        return state
+    order = np.argsort(values, kind="stable")
+    worst, best = order[:count], order[::-1][:count]
+    source = np.arange(batch)
+    source[worst] = best
+
+    def take(x):
+        return x[source] if np.ndim(x) >= 1 and np.shape(x)[0] == batch else x
+
+    # A stream of its own: the key the loop folds per step stays as it is for the other grasps.
+    sub = jax.random.fold_in(jax.random.fold_in(state.key, 0x5EED), state.step)
+    rows = jnp.asarray(worst)
+    moved, faces = _jitter(state.contacts[best], state.faces[best], sub, cfg, surf, prm)
+    return state._replace(
+        contacts=state.contacts.at[rows].set(moved),
+        faces=state.faces.at[rows].set(faces),
+        opt_state=jax.tree_util.tree_map(take, state.opt_state),
+        track=jax.tree_util.tree_map(take, state.track),
+    )
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
 def _run_chunk(optimizer, cfg: _Config, length: int, state: _State, surf, prm: _Params):
     step = _make_step(optimizer, surf, prm, cfg)
@@ -395,6 +438,8 @@ def optimize(
     reseed_starts: int = 16,
     exact_every: int = 4,
     init: tuple[Any, Any] | None = None,
+    restarts: int = 8,
+    restart_fraction: float = 0.25,
     chunk: int = 20,
     callback: Callable[[int, np.ndarray], None] | None = None,
     exact: bool = True,
@@ -428,6 +473,11 @@ def optimize(
         0 turns this off. Near the boundary of force closure the minimum is so sharp that descent
         alone reports small positive values for grasps that are not force closure.
       init: optional starting ``(contacts (batch, n, 3), faces (batch, n))`` on the surface.
+      restarts, restart_fraction: at ``restarts`` evenly spaced steps, the worst
+        ``restart_fraction`` of the batch (by the current surrogate) is replaced by copies of the
+        best grasps, moved by one step length, which go on climbing (0 turns this off; the
+        batch then holds ``batch`` independent runs). Raises the median final Q at the price of
+        diversity: clones end near their parents' local maxima.
       chunk: steps per jitted ``lax.scan`` call; ``callback(done, values)`` runs after each chunk
         (progress bars) with the ``(batch,)`` surrogate values of the last step.
       exact: re-score the final grasps with ``jaxgws.quality.ferrari_canny`` (else ``q`` is the
@@ -452,6 +502,7 @@ def optimize(
         ("reseed_every", reseed_every, 1),
         ("reseed_starts", reseed_starts, 1),
         ("exact_every", exact_every, 0),
+        ("restarts", restarts, 0),
     ):
         if int(val) != val or val < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {val!r}")
@@ -463,6 +514,8 @@ def optimize(
         raise ValueError(f"min_distance must be >= 0, got {min_distance!r}")
     if not penalty_weight >= 0:
         raise ValueError(f"penalty_weight must be >= 0, got {penalty_weight!r}")
+    if not 0 <= restart_fraction <= 0.5:
+        raise ValueError(f"restart_fraction must be in [0, 0.5], got {restart_fraction!r}")
     n_contacts, batch, steps, chunk = int(n_contacts), int(batch), int(steps), int(chunk)
     dtype = jnp.result_type(float)
     kind, ra, rb = _as_region(region, dtype)
@@ -523,8 +576,15 @@ def optimize(
 
     history = []
     done = 0
+    # Restart points split the run into restarts + 1 about equal parts, at multiples of chunk so that
+    # every chunk but the last has the same length (one compiled loop).
+    parts = [round(steps * (i + 1) / (restarts + 1) / chunk) * chunk for i in range(int(restarts))]
+    marks = sorted({m for m in parts if 0 < m < steps})
     while done < steps:
-        length = min(chunk, steps - done)
+        if marks and done == marks[0]:
+            marks.pop(0)
+            state = _restart(state, history[-1][-1], restart_fraction, cfg, surf, prm)
+        length = min(chunk, steps - done, (marks[0] if marks else steps) - done)
         state, values = _run_chunk(optimizer, cfg, length, state, surf, prm)
         history.append(np.asarray(values))
         done += length

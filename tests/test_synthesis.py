@@ -144,3 +144,54 @@ def test_cli_synth_writes_npz_and_figures(tmp_path, sphere):
     assert (tmp_path / "best.png").stat().st_size > 0
     assert (tmp_path / "best_q.png").stat().st_size > 0
     assert main(["synth", "--mesh", str(mesh_file), "--contacts", "1", "-o", str(out)]) == 2
+
+
+def test_restart_clones_the_best_grasps(sphere):
+    """The worst quarter becomes the best quarter's contacts moved by at most one step, on the mesh,
+    with the parents' tracked directions and optimiser moments; the other rows are untouched."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from jaxgws import synthesis as syn
+    from jaxgws.surrogate import init_track, random_starts
+
+    surf = syn._surface_cache(sphere)
+    start = optimize(sphere, 3, batch=BATCH, steps=1, seed=4, exact=False, **LIGHT)
+    contacts, faces = jnp.asarray(start.contacts), jnp.asarray(start.faces, jnp.int32)
+    opt = optax.adam(1.0)
+    opt_state = opt.init(contacts)
+    opt_state = jax.tree_util.tree_map(
+        lambda x: x + jnp.arange(BATCH).reshape((-1,) + (1,) * (x.ndim - 1)) if x.ndim else x,
+        opt_state,
+    )
+    keys = jax.random.split(jax.random.PRNGKey(0), BATCH)
+    track = jax.vmap(init_track)(jax.vmap(lambda k: random_starts(k, 4, jnp.float64))(keys))
+    state = syn._State(contacts, faces, opt_state, track, jax.random.PRNGKey(1), jnp.asarray(7))
+    cfg = syn._Config("linf", "smooth", 4, 0.02, 0.02, 2.0, "none", 3, 5, 8, 40, 0)
+    zero = jnp.zeros(())
+    prm = syn._Params(jnp.asarray(sphere.com), zero + 0.3, zero + 1.0, zero, jnp.zeros(3), zero,
+                      surf.edge, zero + 0.01)  # fmt: skip
+    values = np.array([5.0, 1.0, 7.0, 3.0, 0.5, 6.0, 2.0, 4.0])  # worst 4, 1; best 2, 5
+    new = syn._restart(state, values, 0.25, cfg, surf, prm)
+    worst, best = np.array([4, 1]), np.array([2, 5])
+    kept = np.setdiff1d(np.arange(BATCH), worst)
+    np.testing.assert_array_equal(np.asarray(new.contacts)[kept], start.contacts[kept])
+    moved = np.linalg.norm(np.asarray(new.contacts)[worst] - start.contacts[best], axis=-1)
+    assert np.all(moved > 0) and np.all(moved <= float(surf.edge) * 1.01)
+    assert surface_distance(sphere.trimesh, np.asarray(new.contacts)).max() < 1e-6
+    leaves = [jax.tree_util.tree_leaves((x.track, x.opt_state)) for x in (state, new)]
+    for old, cloned in zip(*leaves, strict=True):
+        if np.ndim(old) and np.shape(old)[0] == BATCH:
+            np.testing.assert_array_equal(np.asarray(cloned)[worst], np.asarray(old)[best])
+            np.testing.assert_array_equal(np.asarray(cloned)[kept], np.asarray(old)[kept])
+
+
+def test_restarts_leave_the_run_alone_until_the_restart(sphere):
+    kw = dict(batch=BATCH, steps=STEPS, seed=3, chunk=20, **LIGHT)
+    off = optimize(sphere, 3, restarts=0, **kw)
+    on = optimize(sphere, 3, restarts=1, restart_fraction=0.25, **kw)  # restart at step 20
+    np.testing.assert_array_equal(on.q_history[:20], off.q_history[:20])
+    kept = np.argsort(on.q_history[19], kind="stable")[2:]
+    np.testing.assert_allclose(on.q_history[20][kept], off.q_history[20][kept], rtol=1e-9)
+    assert not np.allclose(on.q_history[20], off.q_history[20])
