@@ -29,6 +29,10 @@ def _child(args: list[str], log: pathlib.Path) -> tuple[float, float, int]:
     """Run a child process; (wall seconds, peak RSS MiB, exit status)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    # A cold start: no persistent compilation cache (the CLI's default one would serve the second
+    # chunk size the programs the first one compiled).
+    env["JAXGWS_CACHE_DIR"] = ""
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
     t = time.perf_counter()
     with open(log, "w") as out:
         proc = subprocess.Popen(

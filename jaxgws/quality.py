@@ -204,8 +204,10 @@ def _value_flat(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
     return jax.vmap(one)(grasp, u)
 
 
-REFINE_BLOCK = 256  # grasps per device per descent call: one program whatever the open count
-TAIL_FROM = 128  # descent blocks of at least this many rows finish in quarter blocks
+# Grasps per device per descent call: one program whatever the open count. Sampled batches often
+# leave far fewer open grasps than a block, so a block wastes up to its size in padding; 128 costs
+# about 4% of throughput on force-closure-only batches against 256 and halves that waste.
+REFINE_BLOCK = 128
 SEED_BLOCK = 1024  # grasps per device per seed call: bounds the memory of the seed scoring
 
 
@@ -282,27 +284,9 @@ class _Stages:
         # Blocks bound memory: the seeds' (block, ~1300 directions, n) values dominate it otherwise.
         return _in_blocks(self._seed, (grasp,), self.block(size, SEED_BLOCK))
 
-    def refine_blocks(self, size: int) -> tuple[int, int]:
-        """(block, tail block) rows of the descent calls for a batch of ``size``.
-
-        The block follows the whole batch, not the open count, so that a chunk size has fixed
-        programs. The open grasps beyond the last full block run in quarter blocks: a sampled batch
-        often leaves far fewer open grasps than a block, and padding them to a block would cost up
-        to 4x the descent. Small blocks (tests, short batches) keep one program.
-        """
-        block = self.block(size, REFINE_BLOCK)
-        return block, (block // 4 if block >= TAIL_FROM else block)
-
     def refine(self, grasp: Grasp, seeds: np.ndarray, size: int) -> np.ndarray:
-        block, tail = self.refine_blocks(size)
-        count = seeds.shape[0]
-        full = count - count % block if count % block > 0 else count
-        parts = []
-        for lo, hi, rows in ((0, full, block), (full, count, tail)):
-            if hi > lo:
-                sub = jax.tree_util.tree_map(lambda x, a=lo, b=hi: x[a:b], (grasp, seeds))
-                parts.append(_in_blocks(self._refine, sub, rows)[0])
-        return np.concatenate(parts)
+        # The block size follows the whole batch, not the open count: one program per chunk size.
+        return _in_blocks(self._refine, (grasp, seeds), self.block(size, REFINE_BLOCK))[0]
 
     def value(self, grasp: Grasp, u: np.ndarray, size: int) -> np.ndarray:
         return _in_blocks(self._value, (grasp, u), self.block(size, SEED_BLOCK))[0]
@@ -370,9 +354,8 @@ def compile_for(
     grasp = _hard_grasp(contacts, normals, com, mu, torque_scale).flatten()
     one = jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], grasp)
     seeds, u, _ = stages.seed(one, size)
-    # The descent programs of both block sizes a batch of ``size`` uses.
-    for rows in sorted(set(stages.refine_blocks(size))):
-        stages.refine(*_pad_rows((one, seeds), 1, rows), size)
+    # One open grasp compiles the descent program of the block size a batch of ``size`` uses.
+    stages.refine(one, seeds, size)
     stages.value(one, u, size)
 
 
