@@ -205,8 +205,8 @@ def _value_flat(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
 
 
 # Grasps per device per descent call: one program whatever the open count. Sampled batches often
-# leave far fewer open grasps than a block, so a block wastes up to its size in padding; 128 costs
-# about 4% of throughput on force-closure-only batches against 256 and halves that waste.
+# leave far fewer open grasps than a block, which then runs mostly padding. Measured against 256 on
+# 2 CPU devices: sampled batches up to 37% faster (banana), force-closure-only ones 7-12% slower.
 REFINE_BLOCK = 128
 SEED_BLOCK = 1024  # grasps per device per seed call: bounds the memory of the seed scoring
 
