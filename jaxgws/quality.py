@@ -139,9 +139,14 @@ def refine_direction(
     # One more polish with contact-relative tolerances from the best point: it lands grasps at the
     # boundary of force closure (tiny h, all contacts nearly hinged) on h = 0 exactly.
     best = _best(jnp.concatenate([found, polished]), c, B, norm, 1)[0]
-    edge = polish(best, c, B, norm, 0.01, options.polish_iterations, local=True)
-    again = polish(edge, c, B, norm, 0.01, options.polish_iterations, local=True)
-    return _best(jnp.stack([best, edge, again]), c, B, norm, 1)[0]
+
+    # Twice, the second from the first's result; a scan compiles the polish once for both.
+    def edge(u: jax.Array, _) -> tuple[jax.Array, jax.Array]:
+        u = polish(u, c, B, norm, 0.01, options.polish_iterations, local=True)
+        return u, u
+
+    _, edges = jax.lax.scan(edge, best, None, length=2)
+    return _best(jnp.concatenate([best[None], edges]), c, B, norm, 1)[0]
 
 
 def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
@@ -291,6 +296,22 @@ class _Stages:
     def value(self, grasp: Grasp, u: np.ndarray, size: int) -> np.ndarray:
         return _in_blocks(self._value, (grasp, u), self.block(size, SEED_BLOCK))[0]
 
+    def compile(self, one: Grasp, size: int) -> None:
+        """Compile the programs a batch of ``size`` uses, from one grasp ``one`` (leaves ``(1, ...)``)."""
+        if not self.sharded:  # one device: run each program once on padded copies
+            seeds, u, _ = self.seed(one, size)
+            self.refine(one, seeds, size)
+            self.value(one, u, size)
+            return
+        # Several: compile ahead of time, without running, from stand-ins of the right shapes.
+        dtype = np.asarray(one.contacts).dtype
+        shape = jax.eval_shape(lambda g: _seed_flat(g, self.norm, self.soft, self.options)[0], one)
+        rest = ((), (np.zeros(shape.shape, dtype),), (np.zeros((1, 6), dtype),))
+        blocks = (SEED_BLOCK, REFINE_BLOCK, SEED_BLOCK)
+        for run, extra, per_device in zip(self.sharded, rest, blocks, strict=True):
+            g, *arrays = _pad_rows((one, *extra), 1, self.block(size, per_device))
+            run.compile(*g, *arrays)
+
 
 @functools.lru_cache(maxsize=32)
 def _stages(norm: str, soft: bool, options: SolverOptions, devices: tuple) -> _Stages:
@@ -353,10 +374,7 @@ def compile_for(
     stages = _stages(norm, False, options, _device_list(devices))
     grasp = _hard_grasp(contacts, normals, com, mu, torque_scale).flatten()
     one = jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], grasp)
-    seeds, u, _ = stages.seed(one, size)
-    # One open grasp compiles the descent program of the block size a batch of ``size`` uses.
-    stages.refine(one, seeds, size)
-    stages.value(one, u, size)
+    stages.compile(one, size)
 
 
 def _hard_grasp(contacts, normals, com, mu, torque_scale) -> Grasp:

@@ -70,7 +70,7 @@ _TWO_DEVICES = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.mesh import load_mesh
-    from jaxgws.quality import SolverOptions, _stages, quality
+    from jaxgws.quality import SolverOptions, _stages, compile_for, quality
     from jaxgws.sampling import sample_grasps
     from jaxgws.sharding import _shard_map, sharded
     from test_sharding import _batch, _support_fn
@@ -106,6 +106,11 @@ _TWO_DEVICES = textwrap.dedent(
     assert 2 <= np.count_nonzero(both.q > 0) <= 14, both.q  # both stages ran, on mixed blocks
     stages = _stages("linf", False, SolverOptions(), tuple(jax.devices()))
     assert [(r.n_devices, r.serial) for r in stages.sharded] == [(2, False)] * 3
+    # compile_for compiles ahead of time what a later call of that size runs: nothing is left.
+    compile_for(c[:1], n[:1], com, mu=0.3, size=24)
+    compiled = [len(r._compiled) for r in stages.sharded]
+    quality(g.contacts[:24], g.normals[:24], com, mu=0.3)
+    assert [len(r._compiled) for r in stages.sharded] == compiled
 
     def exact(c, n):
         r = quality(c, n, com, mu=0.3)
