@@ -20,7 +20,9 @@ Each of ``batch`` grasps starts from area-uniform random contacts
    clips the update (one median edge length per step) and walks back onto the surface with an
    exact closest-point query over neighbouring triangles (:func:`jaxgws.surface.project`).
 
-At the end every grasp is re-scored with the exact solver ``jaxgws.quality.ferrari_canny``.
+Between chunks, at ``restarts`` evenly spaced steps, the worst quarter of the batch restarts from
+jittered copies of the best grasps (:func:`_restart`). At the end every grasp is re-scored with the
+exact solver ``jaxgws.quality.ferrari_canny``.
 """
 
 from __future__ import annotations
