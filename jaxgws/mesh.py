@@ -10,10 +10,12 @@ import importlib.resources
 import os
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:  # imported on first use: trimesh (and scipy) add 0.5 s to every start-up
+    import trimesh
 
 ArrayLike = Any
 
@@ -61,6 +63,8 @@ def bundled_objects() -> tuple[str, ...]:
 
 
 def _read_file(path: str | os.PathLike) -> trimesh.Trimesh:
+    import trimesh
+
     path = os.fspath(path)
     if not os.path.exists(path):
         raise ValueError(f"mesh file not found: {path}")
@@ -80,6 +84,8 @@ def _read_file(path: str | os.PathLike) -> trimesh.Trimesh:
 
 def _resolve(source: str | os.PathLike | trimesh.Trimesh) -> tuple[str, trimesh.Trimesh, str]:
     """(name, mesh, where) for a bundled id, a path or a Trimesh; ``where`` is used in errors."""
+    import trimesh
+
     if isinstance(source, trimesh.Trimesh):
         return "mesh", source, "the given Trimesh"
     if isinstance(source, str) and source in bundled_objects():
@@ -142,6 +148,8 @@ def load_mesh(
     Raises:
       ValueError: missing, unreadable or empty file, no triangles, unknown bundled id, bad ``com``.
     """
+    import trimesh
+
     name, tm, where = _resolve(source)
     vertices = np.asarray(tm.vertices, dtype=np.float64)
     faces = np.asarray(tm.faces, dtype=np.int64)

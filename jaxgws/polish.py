@@ -40,13 +40,18 @@ def _pieces(u: jax.Array, c: jax.Array, B: jax.Array):
 
 
 def _states(
-    u: jax.Array, c: jax.Array, B: jax.Array, threshold: float, norm: str, local: bool = False
+    u: jax.Array,
+    c: jax.Array,
+    B: jax.Array,
+    threshold: float | jax.Array,
+    norm: str,
+    local: bool | jax.Array = False,
 ):
     bu, t, a, _ = _pieces(u, c, B)
     value = combine(a, norm)
     # Tolerances relative to h, or (local) to each contact's own tangential size: near the boundary
     # of force closure h is tiny while every contact is close to, not on, its hinge.
-    tol = threshold * (jnp.maximum(value, t) if local else value)
+    tol = threshold * jnp.where(local, jnp.maximum(value, t), value)
     if norm == "linf":
         flat = t < tol
         disk = flat & (a > tol)
@@ -134,13 +139,14 @@ def polish(
     norm: str,
     threshold: float | jax.Array,
     iterations: int = 10,
-    local: bool = False,
+    local: bool | jax.Array = False,
 ) -> jax.Array:
     """Newton-solve the optimality system for the contact states read off ``u0`` ``(6,)``.
 
     ``threshold``: relative tolerance that decides the states (e.g. ``|a_i| <= threshold * h`` is a
-    hinge; with ``local``, ``threshold * max(h, ||B_i u||)``). Returns the unit direction ``(6,)``
-    found (possibly no better than ``u0``).
+    hinge; with ``local``, ``threshold * max(h, ||B_i u||)``). Both may be traced, so that one
+    compiled polish serves every tolerance. Returns the unit direction ``(6,)`` found (possibly no
+    better than ``u0``).
     """
     n, m, _ = B.shape
     per_contact = m + 1

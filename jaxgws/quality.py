@@ -129,24 +129,38 @@ def refine_direction(
     y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
     found = jnp.concatenate([seeds, _unit(scale * y)])
 
+    # The polishes run one after another in a single scan, so that one polish body is compiled
+    # (two copies, for the parallel polishes and the edge polishes, cost 2 s more to compile; the
+    # parallel width gained no speed). Rounds: every candidate with every threshold, then two polishes
+    # with contact-relative tolerances (``local``), the first from the best point so far, the second
+    # from the first's result: they land grasps at the boundary of force closure (tiny h, all
+    # contacts nearly hinged) on h = 0 exactly.
     polish_from = _best(found, c, B, norm, options.polish_candidates)
-    thresholds = jnp.asarray(options.polish_thresholds, c.dtype)
-    pairs_u = jnp.repeat(polish_from, thresholds.shape[0], axis=0)
-    pairs_t = jnp.tile(thresholds, polish_from.shape[0])
-    polished = jax.vmap(lambda u, t: polish(u, c, B, norm, t, options.polish_iterations))(
-        pairs_u, pairs_t
+    thresholds = options.polish_thresholds
+    rounds = polish_from.shape[0] * len(thresholds)
+    index = np.arange(rounds + 2)
+    start_of = np.minimum(index // len(thresholds), polish_from.shape[0] - 1)
+    round_threshold = jnp.asarray(
+        [thresholds[i % len(thresholds)] for i in range(rounds)] + [0.01, 0.01], c.dtype
     )
-    # One more polish with contact-relative tolerances from the best point: it lands grasps at the
-    # boundary of force closure (tiny h, all contacts nearly hinged) on h = 0 exactly.
-    best = _best(jnp.concatenate([found, polished]), c, B, norm, 1)[0]
 
-    # Twice, the second from the first's result; a scan compiles the polish once for both.
-    def edge(u: jax.Array, _) -> tuple[jax.Array, jax.Array]:
-        u = polish(u, c, B, norm, 0.01, options.polish_iterations, local=True)
-        return u, u
+    def value(u: jax.Array) -> jax.Array:
+        v = exact_value(u, c, B, norm)
+        return jnp.where(jnp.isfinite(v), v, jnp.inf)
 
-    _, edges = jax.lax.scan(edge, best, None, length=2)
-    return _best(jnp.concatenate([best[None], edges]), c, B, norm, 1)[0]
+    def one_round(carry, x):
+        best, best_value, last = carry
+        i, start, threshold = x
+        u0 = jnp.where(i < rounds, polish_from[start], jnp.where(i == rounds, best, last))
+        u = polish(u0, c, B, norm, threshold, options.polish_iterations, local=i >= rounds)
+        v = value(u)
+        better = v < best_value
+        return (jnp.where(better, u, best), jnp.where(better, v, best_value), u), None
+
+    best = _best(found, c, B, norm, 1)[0]
+    xs = (jnp.asarray(index), jnp.asarray(start_of), round_threshold)
+    (best, _, _), _ = jax.lax.scan(one_round, (best, value(best), best), xs)
+    return best
 
 
 def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
