@@ -218,3 +218,19 @@ def test_help_lists_commands(capsys):
         assert name in text
     assert "p0x,p0y,p0z,n0x,n0y,n0z" in text
     assert cli.main([]) == 2
+
+
+def test_the_command_line_imports_no_mesh_or_plot_library():
+    # Every `jaxgws score` pays for what `import jaxgws.cli` loads: trimesh with scipy is about
+    # 0.5 s, and a file with a centre of mass needs neither (nor matplotlib).
+    code = (
+        "import sys, jaxgws, jaxgws.cli\n"
+        "print(sorted({'trimesh', 'scipy', 'matplotlib'} & {m.split('.')[0] for m in sys.modules}))"
+    )
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+    )
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip() == "[]"
