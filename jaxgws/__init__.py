@@ -9,7 +9,8 @@ The main entry points::
 
 Submodules: ``reference`` (CPU certified Q and the Qhull-m baseline), ``cbf`` (the seed paper's
 continuous boundary formulation, for reproduction), ``conic`` (batched SOCP solver), ``synthesis``
-(gradient-based grasp synthesis), ``plot`` (matplotlib helpers, imported on first use).
+(gradient-based grasp synthesis), ``sharding`` (data parallelism over devices), ``plot``
+(matplotlib helpers); these load on first use.
 """
 
 import importlib
@@ -21,7 +22,7 @@ from jaxgws.resist import ResistResult, resist
 from jaxgws.sampling import SampledGrasps, sample_grasps
 from jaxgws.support import support_value
 
-_LAZY = ("cbf", "conic", "plot", "reference", "synthesis", "surrogate")
+_LAZY = ("cbf", "conic", "plot", "reference", "sharding", "synthesis", "surrogate")
 
 
 def __getattr__(name: str):

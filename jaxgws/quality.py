@@ -92,12 +92,27 @@ def _unit(x: jax.Array) -> jax.Array:
     return jnp.where(ok, x / jnp.where(ok, length, 1.0), jnp.eye(6, dtype=x.dtype)[0])
 
 
+def _lowest(values: jax.Array, k: int) -> jax.Array:
+    """Indices ``(k,)`` of the ``k`` lowest of ``values`` ``(m,)``, lowest first (ties: lower index).
+
+    Repeated argmins rather than ``lax.top_k``: XLA's SPMD partitioner gathers the whole batch
+    before a batched sort or top-k, so a caller's ``jit`` over batch-sharded grasps would not stay
+    data parallel; an argmin partitions along the batch like any reduction. ``k`` is small here.
+    """
+    big = jnp.finfo(values.dtype).max
+    values = jnp.where(jnp.isfinite(values), jnp.minimum(values, big), big)
+    picked = []
+    for _ in range(k):
+        i = jnp.argmin(values)
+        picked.append(i)
+        values = values.at[i].set(jnp.inf)  # above ``big``: never picked again while others remain
+    return jnp.stack(picked)
+
+
 def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: str, k: int) -> jax.Array:
     """The ``k`` directions ``(k, 6)`` of ``directions`` ``(m, 6)`` with the lowest exact value."""
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(directions)
-    values = jnp.where(jnp.isfinite(values), values, jnp.inf)
-    k = min(k, directions.shape[0])
-    return directions[jax.lax.top_k(-values, k)[1]]
+    return directions[_lowest(values, min(k, directions.shape[0]))]
 
 
 def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
@@ -352,8 +367,9 @@ def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, dev
     """
     size = grasp.mu.shape[0]
     if _is_traced(grasp):
-        q, u, closure = _quality_flat(_pad_rows(grasp, size), norm, soft, options)
-        return q[:size], u[:size], closure[:size]
+        # No padding: the caller's program has one shape anyway, and a gather along the batch
+        # would undo a batch sharding of its inputs (each device then solves its own rows).
+        return _quality_flat(grasp, norm, soft, options)
     stages = _stages(norm, soft, options, devices)
     # Host-side gathers in NumPy: indexing device arrays would compile a program per shape.
     grasp = jax.tree_util.tree_map(np.asarray, grasp)

@@ -13,9 +13,9 @@ afterwards.
 How the slices run:
 
 * Accelerators: one ``shard_map`` program over the mesh, so the per-device program is exactly the
-  single-device one on its slice. (A plain ``jit`` over ``NamedSharding`` inputs lets the SPMD
-  partitioner insert collectives: it all-gathers the whole batch before every ``lax.top_k`` of the
-  exact solver.)
+  single-device one on its slice, whatever ``fn`` does (a plain ``jit`` over ``NamedSharding``
+  inputs leaves the split to the SPMD partitioner, which gathers the batch before a batched sort
+  or top-k, for instance).
 * CPU with several devices: by default the slices run one after another, with one executable, on
   the mesh's first device. Forced host devices (``jax_num_cpu_devices``) share one intra-op
   thread pool, and jaxlib's batched LAPACK kernels (the SVD behind ``jnp.linalg.lstsq``, LU

@@ -117,12 +117,22 @@ _TWO_DEVICES = textwrap.dedent(
         return r.q, r.direction
 
     two = sharded(exact)
-    # The one-program form used off CPU: shard_map leaves no collective in the exact solver
-    # (plain jit over NamedSharding inputs all-gathers the batch before every lax.top_k).
+    collective = r"all-gather|all-reduce|collective-permute|all-to-all"
+    # The one-program form used off CPU: shard_map leaves no collective in the exact solver.
     spec = jax.ShapeDtypeStruct(c.shape, c.dtype, sharding=two.sharding)
     hlo = jax.jit(_shard_map(exact, two.mesh)).lower(spec, spec).compile().as_text()
-    assert not re.search(r"all-gather|all-reduce|collective-permute|all-to-all", hlo)
+    assert not re.search(collective, hlo)
     assert "lapack" not in hlo.lower()  # what makes the concurrent CPU runs above safe
+
+    # Traced: under the caller's jit, batch-sharded inputs stay data parallel. XLA partitions the
+    # whole solve along the batch with no collective (a batched lax.top_k would gather it), and
+    # each device's rows give one device's Q.
+    traced = jax.jit(lambda c, n: quality(c, n, com, mu=0.3).q)
+    placed = [jax.device_put(x, two.sharding) for x in (c, n)]
+    q = traced(*placed)
+    assert q.sharding.spec == two.sharding.spec, q.sharding
+    np.testing.assert_allclose(np.asarray(q), both.q, rtol=1e-12, atol=0)
+    assert not re.search(collective, traced.lower(*placed).compile().as_text())
     print("OK")
     """
 )
