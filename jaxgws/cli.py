@@ -17,16 +17,7 @@ Keep module-level imports of such modules light (import JAX inside ``run``): the
 User errors (bad files, bad options) print ``jaxgws: error: ...`` and exit with status 2, without a
 traceback.
 
-Grasp files read by ``score`` (``k`` grasps of ``n`` contacts, normals pointing INTO the object):
-
-- ``.npz``: ``contacts`` and ``normals`` ``(k, n, 3)``; optional ``com`` ``(3,)`` or ``(k, 3)`` and
-  ``mu`` scalar or ``(k,)`` (the files ``jaxgws sample`` writes).
-- ``.npy``: a float array ``(k, n, 6)``, each contact's point then normal, or a structured array of
-  ``k`` records with fields ``contacts`` and ``normals`` of shape ``(n, 3)``.
-- ``.csv``: a header row, then one grasp per row. Columns ``p{i}x,p{i}y,p{i}z,n{i}x,n{i}y,n{i}z``
-  for contact ``i = 0 .. n-1`` (any order) and optionally ``mu``. Blank lines and lines starting
-  with ``#`` are skipped.
-
+Grasp and result files are read and written by :mod:`jaxgws.grasp_files` (formats there).
 Command-line values win over values stored in the file (``--com`` / ``--mesh`` over ``com``,
 ``--mu`` over ``mu``); ``mu`` defaults to 0.3.
 """
@@ -34,25 +25,31 @@ Command-line values win over values stored in the file (``--com`` / ``--mesh`` o
 from __future__ import annotations
 
 import argparse
-import csv
 import importlib
 import importlib.util
 import json
 import os
-import re
 import shutil
 import sys
 import time
-import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from jaxgws.grasp_files import (
+    RESULT_SUFFIXES,
+    GraspFileError,
+    atomic_write,
+    check_suffix,
+    have_pyarrow,
+    read_grasps,
+    write_grasps,
+    write_results,
+)
+
 EXTENSIONS = ("jaxgws.cli_synth",)
-GRASP_SUFFIXES = (".npz", ".npy", ".csv")
-RESULT_SUFFIXES = (".npz", ".csv", ".parquet")
 DEFAULT_MU = 0.3
 FORMATS = """grasp files (k grasps of n contacts, normals pointing INTO the object):
   .npz  arrays contacts, normals (k, n, 3); optional com (3,) or (k, 3), mu () or (k,)
@@ -170,277 +167,6 @@ def _setup_devices(args: argparse.Namespace) -> None:
         print("jaxgws: warning: JAX is already running; --cpu-devices ignored", file=sys.stderr)
 
 
-# --------------------------------------------------------------------------- grasp files
-
-
-@dataclass(frozen=True)
-class GraspFile:
-    """Grasps read from a file: ``contacts``/``normals`` ``(k, n, 3)``, optional ``com``, ``mu``.
-
-    ``lines``: ``(k,)`` line number of each grasp in a CSV file (None for binary files).
-    """
-
-    path: str
-    contacts: np.ndarray
-    normals: np.ndarray
-    com: np.ndarray | None
-    mu: np.ndarray | None
-    lines: np.ndarray | None
-
-    def where(self, i: int) -> str:
-        if self.lines is not None:
-            return f"{self.path}: line {int(self.lines[i])} (grasp {i})"
-        return f"{self.path}: grasp {i}"
-
-
-def _suffix(path: str, allowed: tuple[str, ...], what: str) -> str:
-    ext = os.path.splitext(path)[1].lower()
-    if ext not in allowed:
-        raise CliError(
-            f"{path}: {what} must end in one of {', '.join(allowed)}, not {ext or '(none)'}"
-        )
-    return ext
-
-
-def _float_array(path: str, name: str, x: Any) -> np.ndarray:
-    try:
-        return np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise CliError(f"{path}: array {name!r} is not numeric ({err})") from err
-
-
-def _read_npz(path: str) -> GraspFile:
-    if not zipfile.is_zipfile(path):
-        raise CliError(f"{path}: not an .npz file (an .npz is a zip archive of .npy arrays)")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except Exception as err:
-        raise CliError(f"{path}: cannot read as .npz ({err})") from err
-    missing = [k for k in ("contacts", "normals") if k not in arrays]
-    if missing:
-        raise CliError(
-            f"{path}: missing array(s) {', '.join(missing)} (has: {', '.join(arrays) or 'none'})"
-        )
-    get = {k: _float_array(path, k, v) for k, v in arrays.items() if k in ("contacts", "normals")}
-    com = _float_array(path, "com", arrays["com"]) if "com" in arrays else None
-    mu = _float_array(path, "mu", arrays["mu"]) if "mu" in arrays else None
-    return GraspFile(path, get["contacts"], get["normals"], com, mu, None)
-
-
-def _read_npy(path: str) -> GraspFile:
-    try:
-        data = np.load(path, allow_pickle=False, mmap_mode="r")
-    except Exception as err:
-        raise CliError(f"{path}: cannot read as .npy ({err})") from err
-    if data.dtype.names:
-        missing = [k for k in ("contacts", "normals") if k not in data.dtype.names]
-        if missing:
-            raise CliError(f"{path}: structured array lacks field(s) {', '.join(missing)}")
-        contacts = _float_array(path, "contacts", data["contacts"])
-        normals = _float_array(path, "normals", data["normals"])
-    else:
-        if data.ndim != 3 or data.shape[-1] != 6:
-            raise CliError(
-                f"{path}: expected an array of shape (k, n, 6) (point then normal per contact), "
-                f"got {data.shape}"
-            )
-        arr = _float_array(path, "array", data)
-        contacts, normals = arr[..., :3], arr[..., 3:]
-    return GraspFile(path, contacts, normals, None, None, None)
-
-
-_CSV_COLUMN = re.compile(r"^([pn])(\d+)([xyz])$")
-
-
-def _csv_layout(path: str, header: list[str], line: int) -> tuple[int, np.ndarray, int | None]:
-    """Number of contacts, column index of each ``(contact, p|n, xyz)`` slot, mu column."""
-    slots: dict[tuple[int, int, int], int] = {}
-    mu_col = None
-    for j, name in enumerate(header):
-        m = _CSV_COLUMN.match(name)
-        if name == "mu":
-            mu_col = j
-        elif m:
-            key = (int(m[2]), "pn".index(m[1]), "xyz".index(m[3]))
-            if key in slots:
-                raise CliError(f"{path}: line {line}: column {name!r} appears twice")
-            slots[key] = j
-        else:
-            raise CliError(
-                f"{path}: line {line}: unknown column {name!r}; expected a header like "
-                "p0x,p0y,p0z,n0x,n0y,n0z,p1x,... (and optionally mu)"
-            )
-    if not slots:
-        raise CliError(f"{path}: line {line}: the header names no contact columns (p0x, ...)")
-    n = 1 + max(k[0] for k in slots)
-    index = np.zeros((n, 2, 3), dtype=np.int64)
-    for i in range(n):
-        for a, kind in enumerate("pn"):
-            for b, axis in enumerate("xyz"):
-                if (i, a, b) not in slots:
-                    raise CliError(f"{path}: line {line}: the header lacks column {kind}{i}{axis}")
-                index[i, a, b] = slots[(i, a, b)]
-    return n, index, mu_col
-
-
-def _read_csv(path: str) -> GraspFile:
-    header = None
-    rows: list[list[float]] = []
-    lines: list[int] = []
-    try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            reader = csv.reader(fh)
-            for row in reader:
-                line = reader.line_num
-                if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
-                    continue
-                if header is None:
-                    header = [c.strip() for c in row]
-                    n, index, mu_col = _csv_layout(path, header, line)
-                    continue
-                if len(row) != len(header):
-                    raise CliError(
-                        f"{path}: line {line}: expected {len(header)} fields, got {len(row)}"
-                    )
-                try:
-                    rows.append([float(c) for c in row])
-                except ValueError:
-                    j = next(j for j, c in enumerate(row) if not _is_float(c))
-                    raise CliError(
-                        f"{path}: line {line}, column {header[j]!r}: "
-                        f"cannot read {row[j].strip()!r} as a number"
-                    ) from None
-                lines.append(line)
-    except UnicodeDecodeError as err:
-        raise CliError(f"{path}: not a UTF-8 text CSV file ({err.reason})") from err
-    except csv.Error as err:
-        raise CliError(f"{path}: malformed CSV ({err})") from err
-    if header is None:
-        raise CliError(f"{path}: the file is empty (no header row)")
-    table = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(header))
-    grasp = table[:, index]  # (k, n, 2, 3)
-    mu = table[:, mu_col] if mu_col is not None else None
-    return GraspFile(
-        path, grasp[:, :, 0], grasp[:, :, 1], None, mu, np.asarray(lines, dtype=np.int64)
-    )
-
-
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
-def _validate(g: GraspFile) -> GraspFile:
-    path = g.path
-    if g.contacts.ndim != 3 or g.contacts.shape[-1] != 3:
-        raise CliError(f"{path}: contacts must have shape (k, n, 3), got {g.contacts.shape}")
-    if g.normals.shape != g.contacts.shape:
-        raise CliError(
-            f"{path}: normals {g.normals.shape} and contacts {g.contacts.shape} differ in shape"
-        )
-    k, n, _ = g.contacts.shape
-    if k == 0:
-        raise CliError(f"{path}: the file holds no grasps")
-    if n < 2:
-        raise CliError(f"{path}: a grasp needs at least 2 contacts, got {n}")
-    for name, x in (("contacts", g.contacts), ("normals", g.normals)):
-        bad = ~np.all(np.isfinite(x), axis=(1, 2))
-        if bad.any():
-            raise CliError(f"{g.where(int(np.argmax(bad)))}: {name} contain NaN or inf")
-    length = np.linalg.norm(g.normals, axis=-1)
-    zero = length <= 1e-12
-    if zero.any():
-        i, j = np.argwhere(zero)[0]
-        raise CliError(f"{g.where(int(i))}: the normal of contact {int(j)} has zero length")
-    if g.com is not None and (g.com.shape not in ((3,), (k, 3)) or not np.all(np.isfinite(g.com))):
-        raise CliError(f"{path}: com must be finite with shape (3,) or ({k}, 3), got {g.com.shape}")
-    if g.mu is not None:
-        if g.mu.shape not in ((), (k,)):
-            raise CliError(f"{path}: mu must be a scalar or have shape ({k},), got {g.mu.shape}")
-        bad = ~(np.isfinite(g.mu) & (g.mu > 0))
-        if np.any(bad):
-            i = int(np.argmax(np.atleast_1d(bad)))
-            raise CliError(f"{g.where(i) if g.mu.ndim else path}: mu must be finite and > 0")
-    return g
-
-
-def read_grasps(path: str) -> GraspFile:
-    """Read and validate a grasp file (.npz, .npy, .csv); raises :class:`CliError`."""
-    ext = _suffix(path, GRASP_SUFFIXES, "a grasp file")
-    if not os.path.isfile(path):
-        raise CliError(f"{path}: no such file")
-    reader = {".npz": _read_npz, ".npy": _read_npy, ".csv": _read_csv}[ext]
-    return _validate(reader(path))
-
-
-def write_grasps(path: str, contacts, normals, com, mu: float, **extra: Any) -> None:
-    """Write grasps as .npz (``contacts``, ``normals``, ``com``, ``mu``, extras) or .csv."""
-    ext = _suffix(path, (".npz", ".csv"), "a grasp output")
-    if ext == ".npz":
-        _atomic(
-            path,
-            lambda fh: np.savez(fh, contacts=contacts, normals=normals, com=com, mu=mu, **extra),
-        )
-        return
-    k, n, _ = contacts.shape
-    header = [f"{c}{i}{a}" for i in range(n) for c in "pn" for a in "xyz"]
-    table = np.concatenate([contacts, normals], axis=-1).reshape(k, 6 * n)
-
-    def write(fh):
-        text = [",".join(header)]
-        text += [",".join(repr(float(v)) for v in row) for row in table]
-        fh.write(("\n".join(text) + "\n").encode())
-
-    _atomic(path, write)
-
-
-def _atomic(path: str, write: Callable[[Any], None]) -> None:
-    """Write through a temporary file and rename, so a crash never leaves a half file."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        with open(tmp, "wb") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-# --------------------------------------------------------------------------- results
-
-
-def _have_pyarrow() -> bool:
-    return importlib.util.find_spec("pyarrow") is not None
-
-
-def write_results(path: str, q: np.ndarray, fc: np.ndarray, meta: dict[str, Any]) -> None:
-    """Write ``q`` and ``force_closure`` (``(k,)`` each) as .npz, .csv or .parquet."""
-    ext = _suffix(path, RESULT_SUFFIXES, "the output")
-    if ext == ".npz":
-        _atomic(path, lambda fh: np.savez(fh, q=q, force_closure=fc, **meta))
-    elif ext == ".csv":
-
-        def write(fh):
-            lines = ["index,q,force_closure"]
-            lines += [
-                f"{i},{float(v)!r},{int(b)}" for i, (v, b) in enumerate(zip(q, fc, strict=True))
-            ]
-            fh.write(("\n".join(lines) + "\n").encode())
-
-        _atomic(path, write)
-    else:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        table = pa.table({"index": np.arange(len(q)), "q": q, "force_closure": fc})
-        table = table.replace_schema_metadata({k: json.dumps(v) for k, v in meta.items()})
-        _atomic(path, lambda fh: pq.write_table(table, fh))
-
-
 # --------------------------------------------------------------------------- scoring
 
 
@@ -548,7 +274,7 @@ def _prepare_partial(folder: str, manifest: dict[str, Any], resume: bool) -> Non
             )
         return
     os.makedirs(folder)
-    _atomic(path, lambda fh: fh.write(json.dumps(manifest, indent=1).encode()))
+    atomic_write(path, lambda fh: fh.write(json.dumps(manifest, indent=1).encode()))
 
 
 def _progress(args: argparse.Namespace, total: int, initial: int, unit: str):
@@ -597,8 +323,8 @@ def _configure_score(p: argparse.ArgumentParser) -> None:
 def run_score(args: argparse.Namespace) -> int:
     _setup_devices(args)
     t0 = time.perf_counter()
-    out_ext = _suffix(args.output, RESULT_SUFFIXES, "the output")
-    if out_ext == ".parquet" and not _have_pyarrow():
+    out_ext = check_suffix(args.output, RESULT_SUFFIXES, "the output")
+    if out_ext == ".parquet" and not have_pyarrow():
         raise CliError(f"{args.output}: writing .parquet needs pyarrow; write .npz or .csv instead")
     if args.chunk < 1:
         raise CliError(f"--chunk must be >= 1, got {args.chunk}")
@@ -690,7 +416,7 @@ def run_score(args: argparse.Namespace) -> int:
             t = time.perf_counter()
             q, fc = np.asarray(q, dtype=np.float64), np.asarray(fc, dtype=bool)
             path = os.path.join(folder, _chunk_name(i))
-            _atomic(path, lambda fh, q=q, fc=fc: np.savez(fh, q=q, force_closure=fc))
+            atomic_write(path, lambda fh, q=q, fc=fc: np.savez(fh, q=q, force_closure=fc))
             t_write += time.perf_counter() - t
             done[i] = (q, fc)
             ran += 1
@@ -746,7 +472,7 @@ def run_sample(args: argparse.Namespace) -> int:
     from jaxgws.mesh import load_mesh
     from jaxgws.sampling import sample_grasps
 
-    _suffix(args.output, (".npz", ".csv"), "a grasp output")
+    check_suffix(args.output, (".npz", ".csv"), "a grasp output")
     if args.contacts < 2 or args.count < 1:
         raise CliError("--contacts must be >= 2 and --count >= 1")
     if not args.mu > 0:
@@ -902,7 +628,7 @@ def main(argv: list[str] | None = None) -> int:
     args._fresh_process = argv is None
     try:
         return int(args._run(args))
-    except CliError as err:
+    except (CliError, GraspFileError) as err:
         print(f"jaxgws: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxgws import cli
+from jaxgws import cli, grasp_files
 from jaxgws.mesh import load_mesh
 from jaxgws.sampling import sample_grasps
 
@@ -234,3 +234,12 @@ def test_the_command_line_imports_no_mesh_or_plot_library():
     run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
     assert run.stdout.strip() == "[]"
+
+
+def test_grasp_file_errors_are_value_errors_naming_the_line(tmp_path):
+    bad = tmp_path / "g.csv"
+    bad.write_text("# two contacts\np0x,p0y\n1,2\n")
+    with pytest.raises(ValueError, match=r"g\.csv: line 2: the header lacks column p0z"):
+        grasp_files.read_grasps(str(bad))
+    with pytest.raises(grasp_files.GraspFileError, match="no such file"):
+        grasp_files.read_grasps(str(tmp_path / "missing.npz"))
