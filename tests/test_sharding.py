@@ -128,7 +128,7 @@ _TWO_DEVICES = textwrap.dedent(
     # whole solve along the batch with no collective (a batched lax.top_k would gather it), and
     # each device's rows give one device's Q.
     traced = jax.jit(lambda c, n: quality(c, n, com, mu=0.3).q)
-    placed = [jax.device_put(x, two.sharding) for x in (c, n)]
+    placed = [jax.device_put(x, two.sharding) for x in (c, n)]  # 16 rows: no padding
     q = traced(*placed)
     assert q.sharding.spec == two.sharding.spec, q.sharding
     np.testing.assert_allclose(np.asarray(q), both.q, rtol=1e-12, atol=0)
