@@ -34,6 +34,32 @@ import numpy as np
 from jaxgws.support import combine, matrix_values
 
 _STEPS = 2.0 ** -np.arange(8)  # NumPy: importing jaxgws must not start a JAX backend
+_LOG1P_TERMS = 15  # series terms of log1p on [0, 1]: relative error below 5e-16
+
+
+@jax.custom_jvp
+def softplus(x: jax.Array) -> jax.Array:
+    """``log(1 + exp(x))`` to within 5e-16 relative, without a ``log`` call.
+
+    ``max(x, 0) + log1p(e)`` with ``e = exp(-|x|)`` in ``(0, 1]``, and ``log1p(e) = 2 atanh(s)``
+    with ``s = e / (2 + e) <= 1/3`` summed as an odd series. XLA's CPU backend calls the scalar C
+    library for ``log1p``: measured at 11 ns per element, against 3 ns for this form, and the
+    descent's line search evaluates it 36 times per contact and step.
+    """
+    e = jnp.exp(-jnp.abs(x))
+    s = e / (2.0 + e)
+    s2 = s * s
+    series = jnp.full_like(s, 1.0 / (2 * _LOG1P_TERMS - 1))
+    for k in range(_LOG1P_TERMS - 2, -1, -1):
+        series = series * s2 + 1.0 / (2 * k + 1)
+    return jnp.maximum(x, 0.0) + 2.0 * s * series
+
+
+@softplus.defjvp
+def _softplus_jvp(primals, tangents):
+    # The logistic function; autodiff of the kinked form above would give 0 at x = 0.
+    (x,), (dx,) = primals, tangents
+    return softplus(x), jax.nn.sigmoid(x) * dx
 
 
 class DescentOptions(NamedTuple):
@@ -64,7 +90,7 @@ def smoothed_value(
     bu = jnp.einsum("nmk,k->nm", B, u)
     a = c @ u + jnp.sqrt(jnp.sum(bu * bu, axis=-1) + width**2)
     if norm == "linf":
-        return width * jnp.sum(jax.nn.softplus(a / width))
+        return width * jnp.sum(softplus(a / width))
     scaled = jnp.concatenate([a / width, jnp.zeros((1,), a.dtype)])
     return width * jax.nn.logsumexp(scaled)
 
@@ -90,7 +116,7 @@ def smoothed_derivatives(
     bb = jnp.einsum("nmk,nm->nk", B, bu)  # B_i^T b_i
     g = c + bb / r[:, None]
     if norm == "linf":
-        value = width * jnp.sum(jax.nn.softplus(a / width))
+        value = width * jnp.sum(softplus(a / width))
         weight = jax.nn.sigmoid(a / width)
         grad = weight @ g
         rows, extra = [g], [weight * (1.0 - weight) / width]

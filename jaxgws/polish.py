@@ -104,20 +104,18 @@ def _spd_solve(a: jax.Array, b: jax.Array, floor: jax.Array) -> jax.Array:
     """``a^-1 b`` for a symmetric positive definite ``a`` ``(k, k)``, by Gauss-Jordan elimination.
 
     No pivoting is needed for a positive definite matrix; pivots are floored at ``floor`` so that
-    rounding cannot produce a NaN. A rolled loop of rank-one updates: it compiles faster than
-    LAPACK's batched solve and runs within 10% of it, and it keeps the solver free of LAPACK, whose
-    batched CPU kernels block on XLA's thread pool and deadlock when several device programs run
-    at once on a few cores.
+    rounding cannot produce a NaN. Unrolled rank-one updates with static indices: 25% faster per
+    polish than the same loop rolled (whose dynamic row and column slices cost more than the
+    arithmetic), for 0.5 s more compilation. It keeps the solver free of LAPACK, whose batched
+    CPU kernels block on XLA's thread pool and deadlock when several device programs run at once
+    on a few cores.
     """
     k = a.shape[0]
-    index = jnp.arange(k)
-
-    def eliminate(j, m):
+    m = jnp.concatenate([a, b[:, None]], axis=1)
+    for j in range(k):
         row = m[j] / jnp.maximum(m[j, j], floor)
-        return jnp.where((index == j)[:, None], row[None, :], m - m[:, j][:, None] * row[None, :])
-
-    augmented = jnp.concatenate([a, b[:, None]], axis=1)
-    return jax.lax.fori_loop(0, k, eliminate, augmented)[:, k]
+        m = (m - m[:, j][:, None] * row[None, :]).at[j].set(row)
+    return m[:, k]
 
 
 def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:

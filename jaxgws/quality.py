@@ -31,6 +31,7 @@ from jaxgws.descent import DescentOptions, descend, exact_value
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
 from jaxgws.polish import multipliers, polish
 from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values
+from jaxgws.xla_options import options_for
 
 METHODS = ("exact", "cbf", "qhull")
 
@@ -203,17 +204,12 @@ def _quality_one(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     return _finish_one(grasp, solve_direction(grasp, norm, soft, options), norm, soft, options)
 
 
-_STATIC = ("norm", "soft", "options")
-
-
-@functools.partial(jax.jit, static_argnames=_STATIC)
-def _quality_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+def _quality_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     """The whole solve in one program (used when the inputs are traced: grad, jit, vmap)."""
     return jax.vmap(lambda g: _quality_one(g, norm, soft, options))(grasp)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
-def _seed_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+def _seed_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     """Seeds ``(b, k, 6)`` and the exact value of the best one ``(b,)``."""
 
     def one(g: Grasp):
@@ -225,18 +221,32 @@ def _seed_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     return jax.vmap(one)(grasp)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
-def _refine_flat(grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions):
+def _refine_batch(grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions):
     return jax.vmap(lambda g, s: refine_direction(g, s, norm, soft, options))(grasp, seeds)
 
 
-@functools.partial(jax.jit, static_argnames=("norm", "soft"))
-def _value_flat(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
+def _value_batch(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
     def one(g: Grasp, u: jax.Array) -> jax.Array:
         c, B = contact_matrices(g, soft=soft)
         return combine(matrix_values(u, c, B), norm)
 
     return jax.vmap(one)(grasp, u)
+
+
+_STATIC = ("norm", "soft", "options")
+_STAGE_FUNCTIONS = {
+    "quality": (_quality_batch, _STATIC),
+    "seed": (_seed_batch, _STATIC),
+    "refine": (_refine_batch, _STATIC),
+    "value": (_value_batch, ("norm", "soft")),
+}
+
+
+@functools.cache
+def _program(stage: str, platform: str):
+    """The jitted program of ``stage`` with the solver's compile options for ``platform``."""
+    fn, static = _STAGE_FUNCTIONS[stage]
+    return jax.jit(fn, static_argnames=static, compiler_options=options_for(platform))
 
 
 # Grasps per device per descent call: one program whatever the open count. Sampled batches often
@@ -294,20 +304,26 @@ class _Stages:
     def __init__(self, norm: str, soft: bool, options: SolverOptions, devices: tuple):
         self.norm, self.soft, self.options, self.devices = norm, soft, options, devices
         self.sharded: list = []  # the ShardedBatchFn of each stage, when there are several devices
-        self._seed = self._place(lambda g: _seed_flat(g, norm, soft, options))
-        self._refine = self._place(lambda g, s: (_refine_flat(g, s, norm, soft, options),))
-        self._value = self._place(lambda g, u: (_value_flat(g, u, norm, soft),))
+        self._seed = self._place("seed", lambda f, g: f(g, norm, soft, options))
+        self._refine = self._place("refine", lambda f, g, s: (f(g, s, norm, soft, options),))
+        self._value = self._place("value", lambda f, g, u: (f(g, u, norm, soft),))
 
-    def _place(self, fn):
+    def _place(self, stage: str, call):
+        """``stage`` on the devices: ``call(program, grasp, *arrays)`` runs it on one device's share."""
+        platform = self.devices[0].platform
         if len(self.devices) == 1:
             (device,) = self.devices
-            return lambda g, *rest: fn(*jax.device_put((g, *rest), device))
+            program = _program(stage, platform)
+            return lambda g, *rest: call(program, *jax.device_put((g, *rest), device))
         from jaxgws.sharding import sharded
 
-        width = len(Grasp._fields)
+        fn, width = _STAGE_FUNCTIONS[stage][0], len(Grasp._fields)
         # Concurrent even on CPU devices: safe without LAPACK (see the class docstring).
         run = sharded(
-            lambda *xs: fn(Grasp(*xs[:width]), *xs[width:]), devices=self.devices, serial=False
+            lambda *xs: call(fn, Grasp(*xs[:width]), *xs[width:]),
+            devices=self.devices,
+            serial=False,
+            compiler_options=options_for(platform),
         )
         self.sharded.append(run)
         return lambda g, *rest: run(*g, *rest)
@@ -337,7 +353,7 @@ class _Stages:
             return
         # Several: compile ahead of time, without running, from stand-ins of the right shapes.
         dtype = np.asarray(one.contacts).dtype
-        shape = jax.eval_shape(lambda g: _seed_flat(g, self.norm, self.soft, self.options)[0], one)
+        shape = jax.eval_shape(lambda g: _seed_batch(g, self.norm, self.soft, self.options)[0], one)
         rest = ((), (np.zeros(shape.shape, dtype),), (np.zeros((1, 6), dtype),))
         blocks = (SEED_BLOCK, REFINE_BLOCK, SEED_BLOCK)
         for run, extra, per_device in zip(self.sharded, rest, blocks, strict=True):
@@ -373,9 +389,12 @@ def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, dev
         # Padded to a power of two, so that eager grad/vmap calls on nearby sizes share a program;
         # a power-of-two batch is passed as it is, which keeps a caller's batch sharding intact.
         padded = _pow2(size)
+        # No compile options here: JAX stages this program into the caller's (jit, and the
+        # linearisation of grad), where the caller's options apply.
+        program = _program("quality", "")
         if padded == size:
-            return _quality_flat(grasp, norm, soft, options)
-        q, u, closure = _quality_flat(_pad_rows(grasp, size, padded), norm, soft, options)
+            return program(grasp, norm, soft, options)
+        q, u, closure = program(_pad_rows(grasp, size, padded), norm, soft, options)
         return q[:size], u[:size], closure[:size]
     stages = _stages(norm, soft, options, devices)
     # Host-side gathers in NumPy: indexing device arrays would compile a program per shape.

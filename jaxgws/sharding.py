@@ -96,9 +96,17 @@ class ShardedBatchFn:
     ``serial``: run the slices one after another on the first device. By default true on a CPU
     mesh of several devices, where concurrent programs that call LAPACK can deadlock (see the
     module docstring); pass ``serial=False`` for functions known to make no LAPACK call.
+    ``compiler_options``: XLA options for the program, as for ``jax.jit``.
     """
 
-    def __init__(self, fn: Callable[..., Any], mesh: Mesh, *, serial: bool | None = None):
+    def __init__(
+        self,
+        fn: Callable[..., Any],
+        mesh: Mesh,
+        *,
+        serial: bool | None = None,
+        compiler_options: dict[str, Any] | None = None,
+    ):
         self.fn = fn
         self.mesh = mesh
         self.sharding = NamedSharding(mesh, PartitionSpec(AXIS))
@@ -107,7 +115,8 @@ class ShardedBatchFn:
             serial = len(devices) > 1 and any(d.platform == "cpu" for d in devices)
         self.serial = bool(serial) and len(devices) > 1
         self._device = devices[0]
-        self._jit = jax.jit(fn) if self.serial else jax.jit(_shard_map(fn, mesh))
+        body = fn if self.serial else _shard_map(fn, mesh)
+        self._jit = jax.jit(body, compiler_options=compiler_options)
         self._compiled: dict[tuple, Any] = {}
 
     @property
@@ -177,12 +186,14 @@ def sharded(
     *,
     devices: Sequence[jax.Device] | None = None,
     serial: bool | None = None,
+    compiler_options: dict[str, Any] | None = None,
 ) -> ShardedBatchFn:
     """Wrap a batched ``fn`` to run data-parallel over ``devices`` (default: all local ones).
 
-    ``serial``: see :class:`ShardedBatchFn` (default: serial on a CPU mesh of several devices).
+    ``serial``, ``compiler_options``: see :class:`ShardedBatchFn` (default: serial on a CPU mesh
+    of several devices; XLA's default options).
     """
-    return ShardedBatchFn(fn, batch_mesh(devices), serial=serial)
+    return ShardedBatchFn(fn, batch_mesh(devices), serial=serial, compiler_options=compiler_options)
 
 
 def shard_batch(

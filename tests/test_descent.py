@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgws.descent import smoothed_derivatives, smoothed_value, spd_solve
+from jaxgws.descent import smoothed_derivatives, smoothed_value, softplus, spd_solve
 
 
 @pytest.mark.parametrize("norm", ["linf", "l1"])
@@ -35,3 +35,21 @@ def test_spd_solve_matches_numpy():
         np.testing.assert_allclose(
             spd_solve(jnp.asarray(a), jnp.asarray(b)), np.linalg.solve(a, b), rtol=1e-10
         )
+
+
+def test_softplus_matches_log1p_to_rounding():
+    """The log-free softplus against NumPy's ``logaddexp(0, x)`` over the whole float64 range."""
+    x = np.concatenate(
+        [
+            np.linspace(-50, 50, 100_001),
+            [-1e300, -745.0, -700.0, -1e-300, 0.0, 1e-300, 700.0, 1e300],
+        ]
+    )
+    expected = np.logaddexp(0.0, x)
+    got = np.asarray(softplus(jnp.asarray(x)))
+    tiny = np.finfo(float).tiny
+    assert np.max(np.abs(got - expected) / np.maximum(expected, tiny)) < 1e-15
+    assert np.array_equal(np.asarray(softplus(jnp.asarray([-np.inf, np.inf]))), [0.0, np.inf])
+    # Its autodiff gradient is the logistic function.
+    grad = np.asarray(jax.vmap(jax.grad(softplus))(jnp.asarray(x[:100_001])))
+    np.testing.assert_allclose(grad, 1.0 / (1.0 + np.exp(-x[:100_001])), rtol=1e-14, atol=1e-300)

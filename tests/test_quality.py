@@ -15,9 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxgws.quality import (
-    _refine_flat,
-    _seed_flat,
-    _value_flat,
+    _program,
     compile_for,
     ferrari_canny,
     quality,
@@ -154,7 +152,7 @@ def test_batch_shapes_and_vmap_equal_loop(banana):
 
 
 def _cache_sizes():
-    return [f._cache_size() for f in (_seed_flat, _refine_flat, _value_flat)]
+    return [_program(stage, "cpu")._cache_size() for stage in ("seed", "refine", "value")]
 
 
 def test_no_recompile_for_same_shapes(drill):

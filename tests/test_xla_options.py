@@ -1,0 +1,31 @@
+"""The solver's CPU compile options: probed per jaxlib, and without effect on the results."""
+
+import jax
+import numpy as np
+from conftest import load_certified
+
+from jaxgws.grasp import make_grasp
+from jaxgws.quality import SolverOptions, _program, _seed_batch
+from jaxgws.xla_options import _CPU_OPTIONS, _accepted, cpu_options, options_for
+
+
+def test_unknown_options_are_dropped():
+    assert not _accepted("xla_cpu_no_such_option", True)
+    assert set(cpu_options().items()) <= set(_CPU_OPTIONS)
+    assert "xla_cpu_multi_thread_eigen" in cpu_options()  # a long-standing option
+    assert options_for("gpu") is None and options_for("cpu") == cpu_options()
+
+
+def test_options_do_not_change_results():
+    """The staged programs with the CPU options against the same programs with XLA's defaults."""
+    d = load_certified("035_power_drill_n4_linf_ts1")
+    grasp = make_grasp(d["contacts"][:8], d["normals"][:8], d["com"], mu=0.3).flatten()
+    grasp = jax.tree_util.tree_map(np.asarray, grasp)
+    options = SolverOptions()
+    plain = jax.jit(lambda g: _seed_batch(g, "linf", False, options))
+    seeds, best, value = plain(grasp)
+    tuned = _program("seed", "cpu")(grasp, "linf", False, options)
+    np.testing.assert_allclose(tuned[2], value, rtol=1e-12)
+    u_plain = _program("refine", "")(grasp, seeds, "linf", False, options)
+    u_tuned = _program("refine", "cpu")(grasp, seeds, "linf", False, options)
+    np.testing.assert_allclose(np.asarray(u_tuned), np.asarray(u_plain), atol=1e-9)
