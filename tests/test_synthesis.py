@@ -1,5 +1,6 @@
 """Grasp synthesis: contacts stay on the surface, Q rises, results match the certified reference."""
 
+import jax
 import numpy as np
 import pytest
 import trimesh
@@ -104,12 +105,13 @@ def test_box_with_face_normals_region_and_min_distance():
 
 
 def test_no_recompile_for_new_seed_lr_or_mesh_of_same_size(sphere, sphere_run):
-    from jaxgws.synthesis import _run_chunk
+    from jaxgws.synthesis import _chunk_program
 
-    before = _run_chunk._cache_size()
+    program = _chunk_program(jax.default_backend())
+    before = program._cache_size()
     other = load_mesh(trimesh.creation.icosphere(subdivisions=2, radius=0.08))
     r = optimize(other, 3, batch=BATCH, steps=STEPS, seed=3, **{**LIGHT, "lr": 0.008})
-    assert _run_chunk._cache_size() == before
+    assert program._cache_size() == before
     assert r.q.shape == (BATCH,)
 
 
