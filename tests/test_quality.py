@@ -159,6 +159,7 @@ def test_no_recompile_for_same_shapes(drill):
     c, n, com = drill["contacts"][:16], drill["normals"][:16], drill["com"]
     ferrari_canny(c, n, com, mu=0.3).block_until_ready()
     before = _cache_sizes()
+    assert all(size > 0 for size in before)  # the staged solve runs the CPU-tuned programs
     ferrari_canny(c + 1e-3, n, com + 1e-3, mu=0.35).block_until_ready()
     ferrari_canny(c[:12], n[:12], com, mu=0.3).block_until_ready()  # pads to 16 as well
     assert _cache_sizes() == before
