@@ -87,8 +87,8 @@ def smoothed_value(
     u: jax.Array, c: jax.Array, B: jax.Array, width: jax.Array, norm: str
 ) -> jax.Array:
     """Smooth upper bound ``h_delta(u) >= h(u)`` of the support function (``u``: ``(6,)``)."""
-    bu = jnp.einsum("nmk,k->nm", B, u)
-    a = c @ u + jnp.sqrt(jnp.sum(bu * bu, axis=-1) + width**2)
+    bu = jnp.sum(B * u, axis=-1)
+    a = jnp.sum(c * u, axis=-1) + jnp.sqrt(jnp.sum(bu * bu, axis=-1) + width**2)
     if norm == "linf":
         return width * jnp.sum(softplus(a / width))
     scaled = jnp.concatenate([a / width, jnp.zeros((1,), a.dtype)])
@@ -110,27 +110,27 @@ def smoothed_derivatives(
     is a weighted sum of outer products, formed as one ``X^T diag(w) X``; autodiff's Hessian of the
     same graph costs about twice as much.
     """
-    bu = jnp.einsum("nmk,k->nm", B, u)
+    bu = jnp.sum(B * u, axis=-1)
     r = jnp.sqrt(jnp.sum(bu * bu, axis=-1) + width**2)
-    a = c @ u + r
-    bb = jnp.einsum("nmk,nm->nk", B, bu)  # B_i^T b_i
+    a = jnp.sum(c * u, axis=-1) + r
+    bb = jnp.sum(B * bu[:, :, None], axis=1)  # B_i^T b_i
     g = c + bb / r[:, None]
     if norm == "linf":
         value = width * jnp.sum(softplus(a / width))
         weight = jax.nn.sigmoid(a / width)
-        grad = weight @ g
+        grad = jnp.sum(weight[:, None] * g, axis=0)
         rows, extra = [g], [weight * (1.0 - weight) / width]
     else:
         scaled = jnp.concatenate([a / width, jnp.zeros((1,), a.dtype)])
         value = width * jax.nn.logsumexp(scaled)
         weight = jax.nn.softmax(scaled)[:-1]
-        grad = weight @ g
+        grad = jnp.sum(weight[:, None] * g, axis=0)
         rows = [g, grad[None]]
         extra = [weight / width, jnp.full((1,), -1.0, a.dtype) / width]
     m = B.shape[1]
     x = jnp.concatenate(rows + [B.reshape(-1, 6), bb])
     w = jnp.concatenate(extra + [jnp.repeat(weight / r, m), -weight / r**3])
-    return value, grad, (x * w[:, None]).T @ x
+    return value, grad, jnp.sum((x * w[:, None])[:, :, None] * x[:, None, :], axis=0)
 
 
 def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -193,8 +193,10 @@ def descend(
         width = jnp.maximum(width, jnp.finfo(y.dtype).tiny)
         value, grad, hess = derivatives(y, width)
         project = jnp.eye(6, dtype=y.dtype) - jnp.outer(y, y)
-        g = project @ grad
-        curvature = project @ hess @ project
+        # P grad and P H P with P = I - y y^T, written out: no small dot products (see below).
+        g = grad - y * jnp.sum(y * grad)
+        hy = jnp.sum(hess * y, axis=1)
+        curvature = hess - jnp.outer(y, hy) - jnp.outer(hy, y) + jnp.outer(y, y) * jnp.sum(y * hy)
         floor = options.floor * floor_ratio**i
         system = curvature + floor * value * project + jnp.outer(y, y)
         step = -spd_solve(system, g)

@@ -32,11 +32,12 @@ _DAMPING = (1.0, 0.5, 0.25, 0.1, 0.03)
 
 
 def _pieces(u: jax.Array, c: jax.Array, B: jax.Array):
-    bu = jnp.einsum("nmk,k->nm", B, u)
+    # Products as multiply-and-sum, which XLA fuses (see ``support.matrix_values``).
+    bu = jnp.sum(B * u, axis=-1)
     t = safe_norm(bu)
     unit = bu / jnp.where(t > 0, t, 1.0)[:, None]
-    smooth = c + jnp.einsum("nmk,nm->nk", B, unit)
-    return bu, t, c @ u + t, smooth
+    smooth = c + jnp.sum(B * unit[:, :, None], axis=1)
+    return bu, t, jnp.sum(c * u, axis=-1) + t, smooth
 
 
 def _states(
@@ -74,7 +75,7 @@ def _residual(z, c, B, states, norm):
     bu, t, a, smooth = _pieces(u, c, B)
     p = z[7:].reshape(n, m + 1)
     weight, tangent = p[:, 0], p[:, 1:]
-    spread = jnp.einsum("nmk,nm->nk", B, tangent)
+    spread = jnp.sum(B * tangent[:, :, None], axis=1)
     if norm == "linf":
         g = jnp.select(
             [disk[:, None], apex[:, None], hinge[:, None], inactive[:, None]],
@@ -94,10 +95,10 @@ def _residual(z, c, B, states, norm):
             0.0 * smooth,
         )
         tied_eq = jnp.concatenate([(a - q)[:, None], tangent], axis=1)
-        disk_eq = jnp.concatenate([(c @ u - q)[:, None], bu], axis=1)
+        disk_eq = jnp.concatenate([(jnp.sum(c * u, axis=-1) - q)[:, None], bu], axis=1)
         local = jnp.select([disk[:, None], hinge[:, None]], [disk_eq, tied_eq], p)
     stationary = q * u - jnp.sum(g, axis=0)
-    return jnp.concatenate([stationary, (u @ u - 1.0)[None], local.reshape(-1)])
+    return jnp.concatenate([stationary, (jnp.sum(u * u) - 1.0)[None], local.reshape(-1)])
 
 
 def _spd_solve(a: jax.Array, b: jax.Array, floor: jax.Array) -> jax.Array:

@@ -70,7 +70,9 @@ def contact_matrices(grasp: Grasp, *, soft: bool = False) -> tuple[jax.Array, ja
 
 def matrix_values(u: jax.Array, c: jax.Array, B: jax.Array) -> jax.Array:
     """``(n,)`` contact values ``c_i . u + ||B_i u||`` from :func:`contact_matrices`."""
-    return c @ u + safe_norm(jnp.einsum("nmk,k->nm", B, u))
+    # Products written as multiply-and-sum: XLA fuses them, where batched small dots become one
+    # library call per batch row on CPU.
+    return jnp.sum(c * u, axis=-1) + safe_norm(jnp.sum(B * u, axis=-1))
 
 
 def contact_values(u: jax.Array, grasp: Grasp) -> jax.Array:
