@@ -193,7 +193,7 @@ def descend(
         width = jnp.maximum(width, jnp.finfo(y.dtype).tiny)
         value, grad, hess = derivatives(y, width)
         project = jnp.eye(6, dtype=y.dtype) - jnp.outer(y, y)
-        # P grad and P H P with P = I - y y^T, written out: no small dot products (see below).
+        # P grad and P H P with P = I - y y^T, written out (see ``support.matrix_values``).
         g = grad - y * jnp.sum(y * grad)
         hy = jnp.sum(hess * y, axis=1)
         curvature = hess - jnp.outer(y, hy) - jnp.outer(hy, y) + jnp.outer(y, y) * jnp.sum(y * hy)
