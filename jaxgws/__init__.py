@@ -10,7 +10,8 @@ The main entry points::
 Submodules: ``reference`` (CPU certified Q and the Qhull-m baseline), ``cbf`` (the seed paper's
 continuous boundary formulation, for reproduction), ``conic`` (batched SOCP solver), ``synthesis``
 (gradient-based grasp synthesis), ``sharding`` (data parallelism over devices), ``plot``
-(matplotlib helpers); these load on first use.
+(matplotlib helpers); these load on first use. ``xla_options.cpu_options()`` gives the CPU compile
+options the solver's programs use, for a caller's own ``jax.jit`` around it.
 """
 
 import importlib
