@@ -5,7 +5,7 @@ import numpy as np
 from conftest import load_certified
 
 from jaxgws.grasp import make_grasp
-from jaxgws.quality import SolverOptions, _program, _seed_batch
+from jaxgws.quality import SolverOptions, _program
 from jaxgws.xla_options import _CPU_OPTIONS, _accepted, cpu_options, options_for
 
 
@@ -22,8 +22,7 @@ def test_options_do_not_change_results():
     grasp = make_grasp(d["contacts"][:8], d["normals"][:8], d["com"], mu=0.3).flatten()
     grasp = jax.tree_util.tree_map(np.asarray, grasp)
     options = SolverOptions()
-    plain = jax.jit(lambda g: _seed_batch(g, "linf", False, options))
-    seeds, best, value = plain(grasp)
+    seeds, _, value = _program("seed", "")(grasp, "linf", False, options)
     tuned = _program("seed", "cpu")(grasp, "linf", False, options)
     np.testing.assert_allclose(tuned[2], value, rtol=1e-12)
     u_plain = _program("refine", "")(grasp, seeds, "linf", False, options)
