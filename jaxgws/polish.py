@@ -101,6 +101,62 @@ def _residual(z, c, B, states, norm):
     return jnp.concatenate([stationary, (jnp.sum(u * u) - 1.0)[None], local.reshape(-1)])
 
 
+def _jacobian(z, c, B, states, norm):
+    """Jacobian ``(N, N)`` of :func:`_residual` in closed form (``N = 7 + n (m + 1)``).
+
+    Forward-mode autodiff of the residual costs a third more per polish: it pushes ``N`` tangents
+    through the state selections. The pieces: the Hessian of a smooth contact value
+    ``B_i^T (I - e_i e_i^T) B_i / ||B_i u||`` (``e_i`` the unit ``B_i u``), the gradient of
+    ``a_i``, which is ``c_i + B_i^T e_i``, the rows of ``B_i``, and a 0/1 diagonal for the
+    multipliers a state fixes at 0.
+    """
+    disk, hinge, inactive, apex = states
+    n, m, _ = B.shape
+    u, q = z[:6], z[6]
+    bu, t, _, smooth = _pieces(u, c, B)
+    p = z[7:].reshape(n, m + 1)
+    weight = p[:, 0]
+    dtype = u.dtype
+    # Hessians of the contact values: B^T (I - e e^T) B / t with e = B u / t (0 where t = 0).
+    bt = jnp.sum(B * (bu / jnp.where(t > 0, t, 1.0)[:, None])[:, :, None], axis=1)
+    gram = jnp.sum(B[:, :, :, None] * B[:, :, None, :], axis=1) - bt[:, :, None] * bt[:, None, :]
+    curv = jnp.where(t > 0, 1.0 / jnp.where(t > 0, t, 1.0), 0.0)[:, None, None] * gram
+    zero = jnp.zeros_like(weight)
+    one = jnp.ones_like(weight)
+    if norm == "linf":
+        active = ~(disk | hinge | inactive | apex)
+        coef = jnp.where(active, 1.0, jnp.where(hinge, weight, 0.0))
+        wcol = jnp.where(apex[:, None], c, jnp.where(hinge[:, None], smooth, 0.0))
+        spread = disk | apex
+        row0_u = jnp.where((apex | hinge)[:, None], smooth, 0.0)
+        row0_q = zero
+        row0_d = jnp.where(apex | hinge, 0.0, one)
+        rows_b = disk | apex
+    else:
+        coef = jnp.where(hinge, weight, 0.0)
+        wcol = jnp.where(disk[:, None], c, jnp.where(hinge[:, None], smooth, 0.0))
+        spread = disk
+        row0_u = jnp.where(disk[:, None], c, jnp.where(hinge[:, None], smooth, 0.0))
+        row0_q = jnp.where(disk | hinge, -1.0, 0.0)
+        row0_d = jnp.where(disk | hinge, 0.0, one)
+        rows_b = disk
+    eye = jnp.eye(6, dtype=dtype)
+    top_u = q * eye - jnp.sum(coef[:, None, None] * curv, axis=0)
+    tcols = jnp.where(spread[:, None, None], B, 0.0)  # (n, m, 6): the rows of B_i^T's columns
+    top_p = -jnp.concatenate([wcol[:, None, :], tcols], axis=1).reshape(n * (m + 1), 6).T
+    top = jnp.concatenate([top_u, u[:, None], top_p], axis=1)
+    norm_row = jnp.concatenate([2.0 * u, jnp.zeros(1 + n * (m + 1), dtype)])[None]
+    local_u = jnp.concatenate(
+        [row0_u[:, None, :], jnp.where(rows_b[:, None, None], B, 0.0)], axis=1
+    ).reshape(n * (m + 1), 6)
+    local_q = jnp.concatenate([row0_q[:, None], jnp.zeros((n, m), dtype)], axis=1).reshape(-1, 1)
+    diag = jnp.concatenate(
+        [row0_d[:, None], jnp.broadcast_to(jnp.where(rows_b, 0.0, 1.0)[:, None], (n, m))], axis=1
+    ).reshape(-1)
+    local = jnp.concatenate([local_u, local_q, jnp.diag(diag)], axis=1)
+    return jnp.concatenate([top, norm_row, local], axis=0).astype(dtype)
+
+
 def _spd_solve(a: jax.Array, b: jax.Array, floor: jax.Array) -> jax.Array:
     """``a^-1 b`` for a symmetric positive definite ``a`` ``(k, k)``, by Gauss-Jordan elimination.
 
@@ -131,6 +187,45 @@ def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:
     return _spd_solve(regular, a.T @ b, ridge)
 
 
+def _newton(u0, c, B, norm, threshold, iterations, local):
+    """Damped Newton on the optimality system of the states read off ``u0``; ``(z, states)``."""
+    n, m, _ = B.shape
+    u0 = u0 / jnp.linalg.norm(u0)
+    states = _states(u0, c, B, threshold, norm, local)
+
+    def residual(z: jax.Array) -> jax.Array:
+        return _residual(z, c, B, states, norm)
+
+    value = combine(matrix_values(u0, c, B), norm)
+    z = jnp.concatenate([u0, value[None], jnp.zeros(n * (m + 1), u0.dtype)])
+    # The system is linear in (Q, multipliers) for a fixed u: start from their least-squares values.
+    jac = _jacobian(z, c, B, states, norm)
+    z = z.at[6:].add(-_least_squares(jac[:, 6:], residual(z)))
+    damping = jnp.asarray(_DAMPING, u0.dtype)
+
+    def step(z: jax.Array, _) -> tuple[jax.Array, None]:
+        r = residual(z)
+        # Least squares rather than a plain solve: tied duplicates (equal contacts) make the
+        # system singular.
+        dz = _least_squares(_jacobian(z, c, B, states, norm), r)
+        dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
+        # Keep each step local: the states are only valid near u0.
+        dz = dz * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dz[:6]), 1e-300))
+        trial = z[None] - damping[:, None] * dz[None]
+        size = jax.vmap(lambda x: jnp.linalg.norm(residual(x)))(trial)
+        best = jnp.argmin(size)
+        return jnp.where(size[best] < jnp.linalg.norm(r), trial[best], z), None
+
+    z, _ = jax.lax.scan(step, z, None, length=iterations)
+    return z, states
+
+
+def _direction(z: jax.Array, u0: jax.Array) -> jax.Array:
+    u = z[:6]
+    ok = jnp.all(jnp.isfinite(u)) & (jnp.linalg.norm(u) > 0)
+    return jnp.where(ok, u / jnp.where(ok, jnp.linalg.norm(u), 1.0), u0 / jnp.linalg.norm(u0))
+
+
 def polish(
     u0: jax.Array,
     c: jax.Array,
@@ -147,38 +242,55 @@ def polish(
     compiled polish serves every tolerance. Returns the unit direction ``(6,)`` found (possibly no
     better than ``u0``).
     """
+    z, _ = _newton(u0, c, B, norm, threshold, iterations, local)
+    return _direction(z, u0)
+
+
+# A polished point is a KKT point when its residual is at rounding level (relative to the size of
+# the contact wrenches), its Newton Q matches h(u), and its multipliers are feasible.
+_KKT_RESIDUAL = 1e-12
+_KKT_SLACK = 1e-9
+
+
+def is_kkt_point(z: jax.Array, c: jax.Array, B: jax.Array, states, norm: str) -> jax.Array:
+    """Whether ``z = (u, Q, multipliers)`` solves the optimality system with feasible multipliers.
+
+    Then ``Q u`` is a subgradient of ``h`` at ``u``: a convex combination of support points of
+    the contacts (hinge weights in [0, 1], tangential forces inside their cones), so ``u`` is a
+    stationary point of ``h`` on the sphere and further polishes from nearby starts find the same
+    point. Only the start of the descent decides between such points.
+    """
+    disk, hinge, _, apex = states
     n, m, _ = B.shape
-    per_contact = m + 1
-    u0 = u0 / jnp.linalg.norm(u0)
-    states = _states(u0, c, B, threshold, norm, local)
+    u = z[:6] / jnp.linalg.norm(z[:6])
+    value = combine(matrix_values(u, c, B), norm)
+    size = jnp.maximum(1.0, jnp.maximum(jnp.max(jnp.abs(c)), jnp.max(jnp.abs(B))))
+    p = z[7:].reshape(n, m + 1)
+    weight, tangential = p[:, 0], safe_norm(p[:, 1:])
+    low, high = -_KKT_SLACK, 1.0 + _KKT_SLACK
+    if norm == "linf":
+        feasible = jnp.where(hinge | apex, (weight >= low) & (weight <= high), True)
+        feasible &= jnp.where(disk, tangential <= high, True)
+        feasible &= jnp.where(apex, tangential <= weight + _KKT_SLACK, True)
+    else:
+        feasible = jnp.where(hinge | disk, weight >= low, True)
+        feasible &= jnp.where(disk, tangential <= weight + _KKT_SLACK, True)
+    solved = jnp.linalg.norm(_residual(z, c, B, states, norm)) <= _KKT_RESIDUAL * size
+    agrees = jnp.abs(z[6] - value) <= _KKT_SLACK * value
+    return jnp.all(feasible) & solved & agrees & jnp.all(jnp.isfinite(z))
 
-    def residual(z: jax.Array) -> jax.Array:
-        return _residual(z, c, B, states, norm)
 
-    value = combine(matrix_values(u0, c, B), norm)
-    z = jnp.concatenate([u0, value[None], jnp.zeros(n * per_contact, u0.dtype)])
-    # The system is linear in (Q, multipliers) for a fixed u: start from their least-squares values.
-    jac = jax.jacfwd(residual)(z)
-    z = z.at[6:].add(-_least_squares(jac[:, 6:], residual(z)))
-    damping = jnp.asarray(_DAMPING, u0.dtype)
-
-    def step(z: jax.Array, _) -> tuple[jax.Array, None]:
-        r = residual(z)
-        # Least squares rather than a plain solve: tied duplicates (equal contacts) make the
-        # system singular.
-        dz = _least_squares(jax.jacfwd(residual)(z), r)
-        dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
-        # Keep each step local: the states are only valid near u0.
-        dz = dz * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dz[:6]), 1e-300))
-        trial = z[None] - damping[:, None] * dz[None]
-        size = jax.vmap(lambda x: jnp.linalg.norm(residual(x)))(trial)
-        best = jnp.argmin(size)
-        return jnp.where(size[best] < jnp.linalg.norm(r), trial[best], z), None
-
-    z, _ = jax.lax.scan(step, z, None, length=iterations)
-    u = z[:6]
-    ok = jnp.all(jnp.isfinite(u)) & (jnp.linalg.norm(u) > 0)
-    return jnp.where(ok, u / jnp.where(ok, jnp.linalg.norm(u), 1.0), u0)
+def polish_certified(
+    u0: jax.Array,
+    c: jax.Array,
+    B: jax.Array,
+    norm: str,
+    threshold: float | jax.Array,
+    iterations: int = 10,
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`polish`, and whether the result is a KKT point (:func:`is_kkt_point`)."""
+    z, states = _newton(u0, c, B, norm, threshold, iterations, False)
+    return _direction(z, u0), is_kkt_point(z, c, B, states, norm)
 
 
 def multipliers(
@@ -202,7 +314,7 @@ def multipliers(
     z = jnp.concatenate(
         [u, combine(matrix_values(u, c, B), norm)[None], jnp.zeros(n * (m + 1), u.dtype)]
     )
-    jac = jax.jacfwd(residual)(z)
+    jac = _jacobian(z, c, B, states, norm)
     z = z.at[6:].add(-_least_squares(jac[:, 6:], residual(z)))
     p = z[7:].reshape(n, m + 1)
     bu = jnp.einsum("nmk,k->nm", B, u)

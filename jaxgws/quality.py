@@ -29,7 +29,7 @@ import numpy as np
 from jaxgws import starts
 from jaxgws.descent import DescentOptions, descend, exact_value
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
-from jaxgws.polish import multipliers, polish
+from jaxgws.polish import multipliers, polish, polish_certified
 from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values
 from jaxgws.xla_options import options_for
 
@@ -136,23 +136,41 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     )
 
 
-def refine_direction(
+def descend_candidates(
     grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
-) -> jax.Array:
-    """Descend from the best of ``seeds`` ``(k, 6)`` and polish; the best unit direction ``(6,)``."""
+) -> tuple[jax.Array, jax.Array]:
+    """Descend from the best of ``seeds`` ``(k, 6)``: the directions to polish ``(p, 6)``, best
+    first (``p = polish_candidates``), and the best direction met ``(6,)``."""
     c, B = contact_matrices(grasp, soft=soft)
     scale = _precondition(lever_arms(grasp))
     y0 = _unit(_best(seeds, c, B, norm, options.descent_starts) / scale)
     y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
     found = jnp.concatenate([seeds, _unit(scale * y)])
+    polish_from = _best(found, c, B, norm, options.polish_candidates)
+    return polish_from, polish_from[0]
 
+
+def _value_or_inf(u: jax.Array, c: jax.Array, B: jax.Array, norm: str) -> jax.Array:
+    v = exact_value(u, c, B, norm)
+    return jnp.where(jnp.isfinite(v), v, jnp.inf)
+
+
+def polish_rounds(
+    grasp: Grasp,
+    polish_from: jax.Array,
+    best: jax.Array,
+    norm: str,
+    soft: bool,
+    options: SolverOptions,
+) -> jax.Array:
+    """Every polish of the solver from ``polish_from`` ``(p, 6)``; the best of them and ``best``."""
+    c, B = contact_matrices(grasp, soft=soft)
     # The polishes run one after another in a single scan, so that one polish body is compiled
     # (two copies, for the parallel polishes and the edge polishes, cost 2 s more to compile; the
     # parallel width gained no speed). Rounds: every candidate with every threshold, then two polishes
     # with contact-relative tolerances (``local``), the first from the best point so far, the second
     # from the first's result: they land grasps at the boundary of force closure (tiny h, all
     # contacts nearly hinged) on h = 0 exactly.
-    polish_from = _best(found, c, B, norm, options.polish_candidates)
     thresholds = options.polish_thresholds
     rounds = polish_from.shape[0] * len(thresholds)
     index = np.arange(rounds + 2)
@@ -161,23 +179,27 @@ def refine_direction(
         [thresholds[i % len(thresholds)] for i in range(rounds)] + [0.01, 0.01], c.dtype
     )
 
-    def value(u: jax.Array) -> jax.Array:
-        v = exact_value(u, c, B, norm)
-        return jnp.where(jnp.isfinite(v), v, jnp.inf)
-
     def one_round(carry, x):
         best, best_value, last = carry
         i, start, threshold = x
         u0 = jnp.where(i < rounds, polish_from[start], jnp.where(i == rounds, best, last))
         u = polish(u0, c, B, norm, threshold, options.polish_iterations, local=i >= rounds)
-        v = value(u)
+        v = _value_or_inf(u, c, B, norm)
         better = v < best_value
         return (jnp.where(better, u, best), jnp.where(better, v, best_value), u), None
 
-    best = _best(found, c, B, norm, 1)[0]
     xs = (jnp.asarray(index), jnp.asarray(start_of), round_threshold)
-    (best, _, _), _ = jax.lax.scan(one_round, (best, value(best), best), xs)
+    start = (best, _value_or_inf(best, c, B, norm), best)
+    (best, _, _), _ = jax.lax.scan(one_round, start, xs)
     return best
+
+
+def refine_direction(
+    grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
+) -> jax.Array:
+    """Descend from the best of ``seeds`` ``(k, 6)`` and polish; the best unit direction ``(6,)``."""
+    polish_from, best = descend_candidates(grasp, seeds, norm, soft, options)
+    return polish_rounds(grasp, polish_from, best, norm, soft, options)
 
 
 def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
@@ -221,8 +243,43 @@ def _seed_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     return jax.vmap(one)(grasp)
 
 
-def _refine_batch(grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions):
-    return jax.vmap(lambda g, s: refine_direction(g, s, norm, soft, options))(grasp, seeds)
+def _candidates_batch(
+    grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
+):
+    """The descents: directions to polish ``(b, p, 6)``, best first, and the best's value ``(b,)``."""
+
+    def one(g: Grasp, s: jax.Array):
+        polish_from, best = descend_candidates(g, s, norm, soft, options)
+        c, B = contact_matrices(g, soft=soft)
+        return polish_from, _value_or_inf(best, c, B, norm)
+
+    return jax.vmap(one)(grasp, seeds)
+
+
+def _polish_batch(
+    grasp: Grasp, u0: jax.Array, threshold: jax.Array, norm: str, soft: bool, options: SolverOptions
+):
+    """One polish per grasp from ``u0`` ``(b, 6)``: ``u``, its value and whether it is a KKT point."""
+
+    def one(g: Grasp, u0: jax.Array, t: jax.Array):
+        c, B = contact_matrices(g, soft=soft)
+        u, kkt = polish_certified(u0, c, B, norm, t, options.polish_iterations)
+        return u, _value_or_inf(u, c, B, norm), kkt
+
+    return jax.vmap(one)(grasp, u0, threshold)
+
+
+def _rounds_batch(
+    grasp: Grasp,
+    polish_from: jax.Array,
+    best: jax.Array,
+    norm: str,
+    soft: bool,
+    options: SolverOptions,
+):
+    return jax.vmap(lambda g, p, b: polish_rounds(g, p, b, norm, soft, options))(
+        grasp, polish_from, best
+    )
 
 
 def _value_batch(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
@@ -237,7 +294,9 @@ _STATIC = ("norm", "soft", "options")
 _STAGE_FUNCTIONS = {
     "quality": (_quality_batch, _STATIC),
     "seed": (_seed_batch, _STATIC),
-    "refine": (_refine_batch, _STATIC),
+    "candidates": (_candidates_batch, _STATIC),
+    "polish": (_polish_batch, _STATIC),
+    "rounds": (_rounds_batch, _STATIC),
     "value": (_value_batch, ("norm", "soft")),
 }
 
@@ -253,7 +312,9 @@ def _program(stage: str, platform: str):
 # leave far fewer open grasps than a block, which then runs mostly padding. Measured against 256 on
 # 2 CPU devices: sampled batches up to 37% faster (banana), force-closure-only ones 7-12% slower.
 REFINE_BLOCK = 128
-SEED_BLOCK = 1024  # grasps per device per seed call: bounds the memory of the seed scoring
+# Grasps per device per seed call. The seed scoring's intermediates (block, ~1300 directions, n)
+# then stay in cache: 4,096 drill grasps on 2 CPU devices took 113 ms at 128, 261 ms at 1024.
+SEED_BLOCK = 128
 
 
 def _pow2(size: int) -> int:
@@ -293,7 +354,10 @@ def _in_blocks(fn, arrays: tuple, block: int) -> tuple:
 
 
 class _Stages:
-    """The staged solver's three programs (seed, refine, value) on ``devices``, in fixed blocks.
+    """The staged solver's programs on ``devices``, in fixed blocks.
+
+    ``seed`` scores the seeds, ``candidates`` runs the descents, ``polish`` one polish with its
+    KKT test, ``rounds`` every polish of :func:`polish_rounds`, and ``value`` the final exact value.
 
     On one device the jitted programs run as they are. On several, each block is split evenly
     over a 1-D mesh and every device runs the single-device program on its share
@@ -305,7 +369,9 @@ class _Stages:
         self.norm, self.soft, self.options, self.devices = norm, soft, options, devices
         self.sharded: list = []  # the ShardedBatchFn of each stage, when there are several devices
         self._seed = self._place("seed", lambda f, g: f(g, norm, soft, options))
-        self._refine = self._place("refine", lambda f, g, s: (f(g, s, norm, soft, options),))
+        self._candidates = self._place("candidates", lambda f, g, s: f(g, s, norm, soft, options))
+        self._polish = self._place("polish", lambda f, g, u, t: f(g, u, t, norm, soft, options))
+        self._rounds = self._place("rounds", lambda f, g, p, b: (f(g, p, b, norm, soft, options),))
         self._value = self._place("value", lambda f, g, u: (f(g, u, norm, soft),))
 
     def _place(self, stage: str, call):
@@ -334,28 +400,63 @@ class _Stages:
         return count * min(_pow2(-(-size // count)), per_device)
 
     def seed(self, grasp: Grasp, size: int) -> tuple:
-        # Blocks bound memory: the seeds' (block, ~1300 directions, n) values dominate it otherwise.
         return _in_blocks(self._seed, (grasp,), self.block(size, SEED_BLOCK))
 
     def refine(self, grasp: Grasp, seeds: np.ndarray, size: int) -> np.ndarray:
+        """The solver's direction ``(b, 6)`` for every grasp, polishing only while it pays.
+
+        The best descent result is polished with each threshold in turn until a polish lands on
+        a KKT point; only the grasps where none does run every polish of :func:`polish_rounds`
+        (about 5-20% of force-closure grasps on the YCB pools). Measured on 2,700 YCB grasps (L-inf,
+        L1, lam = 10, soft fingers), Q agrees with running every polish on every grasp to 6e-12
+        relative, for 1.4-3.2 polishes per grasp instead of 11.
+        """
         # The block size follows the whole batch, not the open count: one program per chunk size.
-        return _in_blocks(self._refine, (grasp, seeds), self.block(size, REFINE_BLOCK))[0]
+        block = self.block(size, REFINE_BLOCK)
+        polish_from, value = _in_blocks(self._candidates, (grasp, seeds), block)
+        best = polish_from[:, 0].copy()
+        pending = np.arange(best.shape[0])
+        for threshold in self.options.polish_thresholds:
+            if not pending.size:
+                break
+            sub = jax.tree_util.tree_map(lambda x, p=pending: x[p], grasp)
+            thresholds = np.full(pending.size, threshold, best.dtype)
+            u, v, kkt = _in_blocks(self._polish, (sub, polish_from[pending, 0], thresholds), block)
+            better = v < value[pending]
+            best[pending[better]], value[pending[better]] = u[better], v[better]
+            pending = pending[~kkt]
+        if pending.size:
+            sub = jax.tree_util.tree_map(lambda x: x[pending], (grasp, polish_from))
+            best[pending] = _in_blocks(self._rounds, (*sub, best[pending]), block)[0]
+        return best
 
     def value(self, grasp: Grasp, u: np.ndarray, size: int) -> np.ndarray:
         return _in_blocks(self._value, (grasp, u), self.block(size, SEED_BLOCK))[0]
 
     def compile(self, one: Grasp, size: int) -> None:
         """Compile the programs a batch of ``size`` uses, from one grasp ``one`` (leaves ``(1, ...)``)."""
-        if not self.sharded:  # one device: run each program once on padded copies
-            seeds, u, _ = self.seed(one, size)
-            self.refine(one, seeds, size)
-            self.value(one, u, size)
-            return
-        # Several: compile ahead of time, without running, from stand-ins of the right shapes.
+        # Stand-ins of the right shapes for every stage's arrays after the grasp, in _place order.
         dtype = np.asarray(one.contacts).dtype
-        shape = jax.eval_shape(lambda g: _seed_batch(g, self.norm, self.soft, self.options)[0], one)
-        rest = ((), (np.zeros(shape.shape, dtype),), (np.zeros((1, 6), dtype),))
-        blocks = (SEED_BLOCK, REFINE_BLOCK, SEED_BLOCK)
+        static = (self.norm, self.soft, self.options)
+        seeds = np.zeros(jax.eval_shape(lambda g: _seed_batch(g, *static)[0], one).shape, dtype)
+        polish_from = jax.eval_shape(lambda g, s: _candidates_batch(g, s, *static)[0], one, seeds)
+        u = np.zeros((1, 6), dtype)
+        rest = (
+            (),
+            (seeds,),
+            (u, np.full(1, self.options.polish_thresholds[0], dtype)),
+            (np.zeros(polish_from.shape, dtype), u),
+            (u,),
+        )
+        blocks = (SEED_BLOCK, REFINE_BLOCK, REFINE_BLOCK, REFINE_BLOCK, SEED_BLOCK)
+        if not self.sharded:  # one device: run each program once on padded copies
+            runs = (self._seed, self._candidates, self._polish, self._rounds, self._value)
+            for run, extra, per_device in zip(runs, rest, blocks, strict=True):
+                _in_blocks(
+                    lambda *xs, run=run: run(*xs), (one, *extra), self.block(size, per_device)
+                )
+            return
+        # Several: compile ahead of time, without running.
         for run, extra, per_device in zip(self.sharded, rest, blocks, strict=True):
             g, *arrays = _pad_rows((one, *extra), 1, self.block(size, per_device))
             run.compile(*g, *arrays)

@@ -152,7 +152,8 @@ def test_batch_shapes_and_vmap_equal_loop(banana):
 
 
 def _cache_sizes():
-    return [_program(stage, "cpu")._cache_size() for stage in ("seed", "refine", "value")]
+    stages = ("seed", "candidates", "polish", "rounds", "value")
+    return [_program(stage, "cpu")._cache_size() for stage in stages]
 
 
 def test_no_recompile_for_same_shapes(drill):

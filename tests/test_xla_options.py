@@ -25,6 +25,10 @@ def test_options_do_not_change_results():
     seeds, _, value = _program("seed", "")(grasp, "linf", False, options)
     tuned = _program("seed", "cpu")(grasp, "linf", False, options)
     np.testing.assert_allclose(tuned[2], value, rtol=1e-12)
-    u_plain = _program("refine", "")(grasp, seeds, "linf", False, options)
-    u_tuned = _program("refine", "cpu")(grasp, seeds, "linf", False, options)
+    polish_from, _ = _program("candidates", "")(grasp, seeds, "linf", False, options)
+    tuned_from, _ = _program("candidates", "cpu")(grasp, seeds, "linf", False, options)
+    np.testing.assert_allclose(np.asarray(tuned_from), np.asarray(polish_from), atol=1e-9)
+    best = polish_from[:, 0]
+    u_plain = _program("rounds", "")(grasp, polish_from, best, "linf", False, options)
+    u_tuned = _program("rounds", "cpu")(grasp, polish_from, best, "linf", False, options)
     np.testing.assert_allclose(np.asarray(u_tuned), np.asarray(u_plain), atol=1e-9)

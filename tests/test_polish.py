@@ -1,0 +1,100 @@
+"""The active-set polish: its closed-form Jacobian and its KKT test."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import load_certified
+
+from jaxgws.grasp import make_grasp
+from jaxgws.polish import _jacobian, _newton, _residual, _states, is_kkt_point
+from jaxgws.quality import SolverOptions, _program
+from jaxgws.support import combine, contact_matrices, matrix_values
+
+CASES = [
+    ("035_power_drill_n4_linf_ts1", "linf", False),
+    ("035_power_drill_n4_linf_ts1", "l1", False),
+    ("021_bleach_cleanser_n5_linf_ts1", "linf", True),
+    ("004_sugar_box_n4_l1_ts1", "l1", True),
+]
+
+
+def _grasps(name: str, soft: bool, count: int = 16):
+    d = load_certified(name)
+    torsion = 0.01 if soft else 0.0
+    grasp = make_grasp(
+        d["contacts"][:count], d["normals"][:count], d["com"], mu=0.3, torsion=torsion
+    ).flatten()
+    return jax.tree_util.tree_map(np.asarray, grasp)
+
+
+def _directions(grasp, norm: str, soft: bool) -> np.ndarray:
+    """The solver's minimising directions ``(b, 6)``: every state occurs near them."""
+    options = SolverOptions()
+    seeds = _program("seed", "")(grasp, norm, soft, options)[0]
+    polish_from, _ = _program("candidates", "")(grasp, seeds, norm, soft, options)
+    best = polish_from[:, 0]
+    return np.asarray(_program("rounds", "")(grasp, polish_from, best, norm, soft, options))
+
+
+@pytest.mark.parametrize(("name", "norm", "soft"), CASES)
+def test_jacobian_matches_autodiff(name, norm, soft):
+    """The closed form against forward-mode autodiff of the residual, at points off the solution
+    (non-zero multipliers), with states read at three tolerances so that all five occur."""
+    grasp = _grasps(name, soft)
+    u = _directions(grasp, norm, soft)
+
+    def one(g, u, threshold):
+        c, B = contact_matrices(g, soft=soft)
+        states = _states(u, c, B, threshold, norm)
+        n, m, _ = B.shape
+        z = jnp.concatenate([u, jnp.array([0.3]), 0.1 * jnp.sin(jnp.arange(n * (m + 1)) + 1.0)])
+        z = z.at[:6].add(0.01 * jnp.cos(jnp.arange(6.0)))
+        closed = _jacobian(z, c, B, states, norm)
+        auto = jax.jacfwd(lambda x: _residual(x, c, B, states, norm))(z)
+        counts = jnp.stack([jnp.sum(s) for s in states])
+        return jnp.max(jnp.abs(closed - auto)) / jnp.max(jnp.abs(auto)), counts
+
+    seen = 0
+    for threshold in (0.03, 0.3, 1.0):
+        error, counts = jax.vmap(lambda g, u, t=threshold: one(g, u, t))(grasp, u)
+        assert float(jnp.max(error)) < 1e-13
+        seen = seen + np.asarray(counts).sum(axis=0)
+    # disk, hinge, inactive (and apex for L-inf) all met: the comparison covers every branch.
+    assert np.all(seen[:3] > 0) and (norm == "l1" or seen[3] > 0)
+
+
+@pytest.mark.parametrize(("name", "norm", "soft"), CASES)
+def test_kkt_test_accepts_minimisers_and_rejects_others(name, norm, soft):
+    """Polished from the minimiser, most points pass. Solved systems for wrong states (too wide a
+    tolerance, a shifted start) must pass only with multipliers in range and Q equal to h(u)."""
+    grasp = _grasps(name, soft, 32)
+    u = _directions(grasp, norm, soft)
+
+    def one(g, u, threshold, shift):
+        c, B = contact_matrices(g, soft=soft)
+        z, states = _newton(
+            u + shift * jnp.sin(3.0 * jnp.arange(6.0) + 1.0), c, B, norm, threshold, 6, False
+        )
+        disk, hinge, _, apex = states
+        weight = z[7:].reshape(B.shape[0], -1)[:, 0]
+        bounded = hinge | apex | (disk & (norm == "l1"))
+        inside = ~jnp.any(bounded & (weight < -1e-6))
+        if norm == "linf":
+            inside &= ~jnp.any((hinge | apex) & (weight > 1 + 1e-6))
+        h = combine(matrix_values(z[:6] / jnp.linalg.norm(z[:6]), c, B), norm)
+        agrees = jnp.abs(z[6] - h) <= 1e-6 * h
+        solved = jnp.linalg.norm(_residual(z, c, B, states, norm)) < 1e-13
+        off = z.at[:6].add(1e-3 * jnp.arange(1.0, 7.0))  # a direction off the solution
+        kkt = is_kkt_point(z, c, B, states, norm)
+        return kkt, solved, inside & agrees, is_kkt_point(off, c, B, states, norm)
+
+    rejected = 0
+    for threshold, shift in [(0.1, 0.0), (0.3, 0.02), (0.6, 0.0), (1.0, 0.0)]:
+        run = jax.vmap(lambda g, u, t=threshold, s=shift: one(g, u, t, s))
+        kkt, solved, valid, off = (np.asarray(x) for x in run(grasp, u))
+        if shift == 0.0 and threshold == 0.1:
+            assert kkt.mean() >= 0.75  # polished from the minimiser
+        assert np.all(valid[kkt]) and not off.any()
+        rejected += np.sum(solved & ~kkt)
+    assert rejected > 0  # solved systems that are not KKT points did occur
