@@ -7,7 +7,9 @@ The solver, for one grasp (vmapped over the batch):
 2. *Descent* (:mod:`jaxgws.descent`): preconditioned, smoothed Newton with continuation from the
    best seeds in parallel.
 3. *Polish* (:mod:`jaxgws.polish`): an active-set Newton solve of the optimality system that lands
-   on the kinked minimiser exactly.
+   on the kinked minimiser exactly. With concrete inputs the best descent result is polished with
+   one state tolerance after another until a polish lands on a KKT point; only the grasps where
+   none does run every polish (:func:`polish_rounds`). Traced inputs run every polish.
 
 Every candidate direction met on the way is scored with the exact support function and the lowest
 wins, so the returned ``q = h(u)`` is always an upper bound on the true Q, attained to rounding when

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgws.descent import smoothed_derivatives, smoothed_value, softplus, spd_solve
+from jaxgws.descent import _trials, smoothed_derivatives, smoothed_value, softplus, spd_solve
 
 
 @pytest.mark.parametrize("norm", ["linf", "l1"])
@@ -24,6 +24,27 @@ def test_smoothed_derivatives_match_autodiff(norm, width):
     np.testing.assert_allclose(grad, jax.grad(f)(u), rtol=1e-11, atol=1e-12)
     auto = jax.hessian(f)(u)
     np.testing.assert_allclose(hess, auto, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(auto))))
+
+
+@pytest.mark.parametrize("norm", ["linf", "l1"])
+def test_line_search_trials_match_direct_evaluation(norm):
+    """The trials' values from the pieces at s y and s d against evaluating each trial directly."""
+    rng = np.random.default_rng(2)
+    c = jnp.asarray(rng.normal(size=(5, 6)))
+    B = jnp.asarray(rng.normal(size=(5, 3, 6)))
+    scale = jnp.asarray([1.0, 1.0, 1.0, 8.0, 8.0, 8.0])
+    y = jnp.asarray(rng.normal(size=6))
+    y = y / jnp.linalg.norm(y)
+    step = jnp.asarray(rng.normal(size=6))
+    u = scale * y
+    cu, bu = jnp.sum(c * u, axis=-1), jnp.sum(B * u, axis=-1)
+    trial, values = _trials(y, step, u, cu, bu, c, B, scale, 0.05, norm)
+    direct = [
+        smoothed_value(scale * t, c, B, 0.05, norm) / jnp.linalg.norm(scale * t) for t in trial
+    ]
+    np.testing.assert_allclose(values, np.asarray(direct), rtol=1e-12)
+    np.testing.assert_allclose(jnp.linalg.norm(trial, axis=1), 1.0, rtol=1e-14)
+    np.testing.assert_allclose(trial[0], (y + step) / jnp.linalg.norm(y + step), rtol=1e-14)
 
 
 def test_spd_solve_matches_numpy():

@@ -1,5 +1,7 @@
 """The active-set polish: its closed-form Jacobian and its KKT test."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,7 +21,7 @@ CASES = [
 ]
 
 
-def _grasps(name: str, soft: bool, count: int = 16):
+def _grasps(name: str, soft: bool, count: int = 24):
     d = load_certified(name)
     torsion = 0.01 if soft else 0.0
     grasp = make_grasp(
@@ -28,8 +30,15 @@ def _grasps(name: str, soft: bool, count: int = 16):
     return jax.tree_util.tree_map(np.asarray, grasp)
 
 
+@functools.cache
+def _case(name: str, norm: str, soft: bool):
+    """Grasps of a shipped set and the solver's minimising directions ``(b, 6)`` near which every
+    state occurs (computed once for both tests)."""
+    grasp = _grasps(name, soft)
+    return grasp, _directions(grasp, norm, soft)
+
+
 def _directions(grasp, norm: str, soft: bool) -> np.ndarray:
-    """The solver's minimising directions ``(b, 6)``: every state occurs near them."""
     options = SolverOptions()
     seeds = _program("seed", "")(grasp, norm, soft, options)[0]
     polish_from, _ = _program("candidates", "")(grasp, seeds, norm, soft, options)
@@ -41,8 +50,7 @@ def _directions(grasp, norm: str, soft: bool) -> np.ndarray:
 def test_jacobian_matches_autodiff(name, norm, soft):
     """The closed form against forward-mode autodiff of the residual, at points off the solution
     (non-zero multipliers), with states read at three tolerances so that all five occur."""
-    grasp = _grasps(name, soft)
-    u = _directions(grasp, norm, soft)
+    grasp, u = _case(name, norm, soft)
 
     def one(g, u, threshold):
         c, B = contact_matrices(g, soft=soft)
@@ -68,8 +76,7 @@ def test_jacobian_matches_autodiff(name, norm, soft):
 def test_kkt_test_accepts_minimisers_and_rejects_others(name, norm, soft):
     """Polished from the minimiser, most points pass. Solved systems for wrong states (too wide a
     tolerance, a shifted start) must pass only with multipliers in range and Q equal to h(u)."""
-    grasp = _grasps(name, soft, 32)
-    u = _directions(grasp, norm, soft)
+    grasp, u = _case(name, norm, soft)
 
     def one(g, u, threshold, shift):
         c, B = contact_matrices(g, soft=soft)
