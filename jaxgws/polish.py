@@ -287,9 +287,10 @@ def polish_certified(
     norm: str,
     threshold: float | jax.Array,
     iterations: int = 10,
+    local: bool | jax.Array = False,
 ) -> tuple[jax.Array, jax.Array]:
     """:func:`polish`, and whether the result is a KKT point (:func:`is_kkt_point`)."""
-    z, states = _newton(u0, c, B, norm, threshold, iterations, False)
+    z, states = _newton(u0, c, B, norm, threshold, iterations, local)
     return _direction(z, u0), is_kkt_point(z, c, B, states, norm)
 
 

@@ -9,7 +9,7 @@ The solver, for one grasp (vmapped over the batch):
 3. *Polish* (:mod:`jaxgws.polish`): an active-set Newton solve of the optimality system that lands
    on the kinked minimiser exactly. With concrete inputs the best descent result is polished with
    one state tolerance after another until a polish lands on a KKT point; only the grasps where
-   none does run every polish (:func:`polish_rounds`). Traced inputs run every polish.
+   none does run every polish (:func:`polish_schedule`). Traced inputs run every polish.
 
 Every candidate direction met on the way is scored with the exact support function and the lowest
 wins, so the returned ``q = h(u)`` is always an upper bound on the true Q, attained to rounding when
@@ -157,6 +157,22 @@ def _value_or_inf(u: jax.Array, c: jax.Array, B: jax.Array, norm: str) -> jax.Ar
     return jnp.where(jnp.isfinite(v), v, jnp.inf)
 
 
+BEST, LAST = -1, -2  # polish sources besides the candidates: the best point so far, the last result
+
+
+def polish_schedule(candidates: int, options: SolverOptions) -> tuple[tuple[int, float, bool], ...]:
+    """The solver's polishes as ``(source, threshold, local)``, in order.
+
+    Every candidate (``source`` its index, best first) with every threshold, then two polishes with
+    contact-relative tolerances (``local``), the first from the best point so far, the second from
+    the first's result: they land grasps at the boundary of force closure (tiny h, all contacts
+    nearly hinged) on h = 0 exactly. The first rounds (candidate 0 with each threshold) are the
+    ones the staged solve runs until a KKT point.
+    """
+    rounds = [(k, t, False) for k in range(candidates) for t in options.polish_thresholds]
+    return (*rounds, (BEST, 0.01, True), (LAST, 0.01, True))
+
+
 def polish_rounds(
     grasp: Grasp,
     polish_from: jax.Array,
@@ -165,32 +181,25 @@ def polish_rounds(
     soft: bool,
     options: SolverOptions,
 ) -> jax.Array:
-    """Every polish of the solver from ``polish_from`` ``(p, 6)``; the best of them and ``best``."""
+    """Every polish of :func:`polish_schedule` from ``polish_from`` ``(p, 6)``; the best of them
+    and ``best``."""
     c, B = contact_matrices(grasp, soft=soft)
-    # The polishes run one after another in a single scan, so that one polish body is compiled
-    # (two copies, for the parallel polishes and the edge polishes, cost 2 s more to compile; the
-    # parallel width gained no speed). Rounds: every candidate with every threshold, then two polishes
-    # with contact-relative tolerances (``local``), the first from the best point so far, the second
-    # from the first's result: they land grasps at the boundary of force closure (tiny h, all
-    # contacts nearly hinged) on h = 0 exactly.
-    thresholds = options.polish_thresholds
-    rounds = polish_from.shape[0] * len(thresholds)
-    index = np.arange(rounds + 2)
-    start_of = np.minimum(index // len(thresholds), polish_from.shape[0] - 1)
-    round_threshold = jnp.asarray(
-        [thresholds[i % len(thresholds)] for i in range(rounds)] + [0.01, 0.01], c.dtype
-    )
+    # One after another in a single scan, so that one polish body is compiled (two copies, for the
+    # parallel polishes and the edge polishes, cost 2 s more to compile; the parallel width gained
+    # no speed).
+    source, threshold, local = zip(*polish_schedule(polish_from.shape[0], options), strict=True)
 
     def one_round(carry, x):
         best, best_value, last = carry
-        i, start, threshold = x
-        u0 = jnp.where(i < rounds, polish_from[start], jnp.where(i == rounds, best, last))
-        u = polish(u0, c, B, norm, threshold, options.polish_iterations, local=i >= rounds)
+        source, threshold, local = x
+        candidate = polish_from[jnp.maximum(source, 0)]
+        u0 = jnp.where(source >= 0, candidate, jnp.where(source == BEST, best, last))
+        u = polish(u0, c, B, norm, threshold, options.polish_iterations, local=local)
         v = _value_or_inf(u, c, B, norm)
         better = v < best_value
         return (jnp.where(better, u, best), jnp.where(better, v, best_value), u), None
 
-    xs = (jnp.asarray(index), jnp.asarray(start_of), round_threshold)
+    xs = (jnp.asarray(source), jnp.asarray(threshold, c.dtype), jnp.asarray(local))
     start = (best, _value_or_inf(best, c, B, norm), best)
     (best, _, _), _ = jax.lax.scan(one_round, start, xs)
     return best
@@ -259,29 +268,23 @@ def _candidates_batch(
 
 
 def _polish_batch(
-    grasp: Grasp, u0: jax.Array, threshold: jax.Array, norm: str, soft: bool, options: SolverOptions
-):
-    """One polish per grasp from ``u0`` ``(b, 6)``: ``u``, its value and whether it is a KKT point."""
-
-    def one(g: Grasp, u0: jax.Array, t: jax.Array):
-        c, B = contact_matrices(g, soft=soft)
-        u, kkt = polish_certified(u0, c, B, norm, t, options.polish_iterations)
-        return u, _value_or_inf(u, c, B, norm), kkt
-
-    return jax.vmap(one)(grasp, u0, threshold)
-
-
-def _rounds_batch(
     grasp: Grasp,
-    polish_from: jax.Array,
-    best: jax.Array,
+    u0: jax.Array,
+    threshold: jax.Array,
+    local: jax.Array,
     norm: str,
     soft: bool,
     options: SolverOptions,
 ):
-    return jax.vmap(lambda g, p, b: polish_rounds(g, p, b, norm, soft, options))(
-        grasp, polish_from, best
-    )
+    """One polish per grasp from ``u0`` ``(b, 6)`` with per-grasp ``threshold`` and ``local``
+    ``(b,)``: the direction, its value and whether it is a KKT point."""
+
+    def one(g: Grasp, u0: jax.Array, t: jax.Array, local: jax.Array):
+        c, B = contact_matrices(g, soft=soft)
+        u, kkt = polish_certified(u0, c, B, norm, t, options.polish_iterations, local)
+        return u, _value_or_inf(u, c, B, norm), kkt
+
+    return jax.vmap(one)(grasp, u0, threshold, local)
 
 
 def _value_batch(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
@@ -298,7 +301,6 @@ _STAGE_FUNCTIONS = {
     "seed": (_seed_batch, _STATIC),
     "candidates": (_candidates_batch, _STATIC),
     "polish": (_polish_batch, _STATIC),
-    "rounds": (_rounds_batch, _STATIC),
     "value": (_value_batch, ("norm", "soft")),
 }
 
@@ -358,8 +360,8 @@ def _in_blocks(fn, arrays: tuple, block: int) -> tuple:
 class _Stages:
     """The staged solver's programs on ``devices``, in fixed blocks.
 
-    ``seed`` scores the seeds, ``candidates`` runs the descents, ``polish`` one polish with its
-    KKT test, ``rounds`` every polish of :func:`polish_rounds`, and ``value`` the final exact value.
+    ``seed`` scores the seeds, ``candidates`` runs the descents, ``polish`` one polish with its KKT
+    test (every round of :func:`polish_schedule` runs through it), ``value`` the final exact value.
 
     On one device the jitted programs run as they are. On several, each block is split evenly
     over a 1-D mesh and every device runs the single-device program on its share
@@ -372,8 +374,9 @@ class _Stages:
         self.sharded: list = []  # the ShardedBatchFn of each stage, when there are several devices
         self._seed = self._place("seed", lambda f, g: f(g, norm, soft, options))
         self._candidates = self._place("candidates", lambda f, g, s: f(g, s, norm, soft, options))
-        self._polish = self._place("polish", lambda f, g, u, t: f(g, u, t, norm, soft, options))
-        self._rounds = self._place("rounds", lambda f, g, p, b: (f(g, p, b, norm, soft, options),))
+        self._polish = self._place(
+            "polish", lambda f, g, u, t, local: f(g, u, t, local, norm, soft, options)
+        )
         self._value = self._place("value", lambda f, g, u: (f(g, u, norm, soft),))
 
     def _place(self, stage: str, call):
@@ -408,7 +411,7 @@ class _Stages:
         """The solver's direction ``(b, 6)`` for every grasp, polishing only while it pays.
 
         The best descent result is polished with each threshold in turn until a polish lands on
-        a KKT point; only the grasps where none does run every polish of :func:`polish_rounds`
+        a KKT point; only the grasps where none does run the rest of :func:`polish_schedule`
         (about 5-20% of force-closure grasps on the YCB pools). Measured on 2,700 YCB grasps (L-inf,
         L1, lam = 10, soft fingers), Q agrees with running every polish on every grasp to 6e-12
         relative, for 1.4-3.2 polishes per grasp instead of 11.
@@ -416,20 +419,23 @@ class _Stages:
         # The block size follows the whole batch, not the open count: one program per chunk size.
         block = self.block(size, REFINE_BLOCK)
         polish_from, value = _in_blocks(self._candidates, (grasp, seeds), block)
-        best = polish_from[:, 0].copy()
+        best, last = polish_from[:, 0].copy(), polish_from[:, 0].copy()
+        schedule = polish_schedule(polish_from.shape[1], self.options)
+        first = len(self.options.polish_thresholds)  # candidate 0 with every threshold
         pending = np.arange(best.shape[0])
-        for threshold in self.options.polish_thresholds:
+        for i, (source, threshold, local) in enumerate(schedule):
             if not pending.size:
                 break
             sub = jax.tree_util.tree_map(lambda x, p=pending: x[p], grasp)
-            thresholds = np.full(pending.size, threshold, best.dtype)
-            u, v, kkt = _in_blocks(self._polish, (sub, polish_from[pending, 0], thresholds), block)
+            start = {BEST: best, LAST: last}.get(source)
+            u0 = polish_from[pending, source] if start is None else start[pending]
+            flags = (np.full(pending.size, threshold, best.dtype), np.full(pending.size, local))
+            u, v, kkt = _in_blocks(self._polish, (sub, u0, *flags), block)
             better = v < value[pending]
             best[pending[better]], value[pending[better]] = u[better], v[better]
-            pending = pending[~kkt]
-        if pending.size:
-            sub = jax.tree_util.tree_map(lambda x: x[pending], (grasp, polish_from))
-            best[pending] = _in_blocks(self._rounds, (*sub, best[pending]), block)[0]
+            last[pending] = u
+            if i < first:
+                pending = pending[~kkt]
         return best
 
     def value(self, grasp: Grasp, u: np.ndarray, size: int) -> np.ndarray:
@@ -441,18 +447,16 @@ class _Stages:
         dtype = np.asarray(one.contacts).dtype
         static = (self.norm, self.soft, self.options)
         seeds = np.zeros(jax.eval_shape(lambda g: _seed_batch(g, *static)[0], one).shape, dtype)
-        polish_from = jax.eval_shape(lambda g, s: _candidates_batch(g, s, *static)[0], one, seeds)
         u = np.zeros((1, 6), dtype)
         rest = (
             (),
             (seeds,),
-            (u, np.full(1, self.options.polish_thresholds[0], dtype)),
-            (np.zeros(polish_from.shape, dtype), u),
+            (u, np.full(1, self.options.polish_thresholds[0], dtype), np.zeros(1, bool)),
             (u,),
         )
-        blocks = (SEED_BLOCK, REFINE_BLOCK, REFINE_BLOCK, REFINE_BLOCK, SEED_BLOCK)
+        blocks = (SEED_BLOCK, REFINE_BLOCK, REFINE_BLOCK, SEED_BLOCK)
         if not self.sharded:  # one device: run each program once on padded copies
-            runs = (self._seed, self._candidates, self._polish, self._rounds, self._value)
+            runs = (self._seed, self._candidates, self._polish, self._value)
             for run, extra, per_device in zip(runs, rest, blocks, strict=True):
                 _in_blocks(
                     lambda *xs, run=run: run(*xs), (one, *extra), self.block(size, per_device)

@@ -39,11 +39,7 @@ def _case(name: str, norm: str, soft: bool):
 
 
 def _directions(grasp, norm: str, soft: bool) -> np.ndarray:
-    options = SolverOptions()
-    seeds = _program("seed", "")(grasp, norm, soft, options)[0]
-    polish_from, _ = _program("candidates", "")(grasp, seeds, norm, soft, options)
-    best = polish_from[:, 0]
-    return np.asarray(_program("rounds", "")(grasp, polish_from, best, norm, soft, options))
+    return np.asarray(_program("quality", "")(grasp, norm, soft, SolverOptions())[1])
 
 
 @pytest.mark.parametrize(("name", "norm", "soft"), CASES)

@@ -152,7 +152,7 @@ def test_batch_shapes_and_vmap_equal_loop(banana):
 
 
 def _cache_sizes():
-    stages = ("seed", "candidates", "polish", "rounds", "value")
+    stages = ("seed", "candidates", "polish", "value")
     return [_program(stage, "cpu")._cache_size() for stage in stages]
 
 

@@ -28,7 +28,8 @@ def test_options_do_not_change_results():
     polish_from, _ = _program("candidates", "")(grasp, seeds, "linf", False, options)
     tuned_from, _ = _program("candidates", "cpu")(grasp, seeds, "linf", False, options)
     np.testing.assert_allclose(np.asarray(tuned_from), np.asarray(polish_from), atol=1e-9)
-    best = polish_from[:, 0]
-    u_plain = _program("rounds", "")(grasp, polish_from, best, "linf", False, options)
-    u_tuned = _program("rounds", "cpu")(grasp, polish_from, best, "linf", False, options)
+    flags = (polish_from[:, 0], np.full(8, 0.1), np.zeros(8, bool))
+    u_plain, v_plain, _ = _program("polish", "")(grasp, *flags, "linf", False, options)
+    u_tuned, v_tuned, _ = _program("polish", "cpu")(grasp, *flags, "linf", False, options)
     np.testing.assert_allclose(np.asarray(u_tuned), np.asarray(u_plain), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(v_tuned), np.asarray(v_plain), rtol=1e-12)
