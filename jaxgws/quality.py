@@ -412,9 +412,9 @@ class _Stages:
 
         The best descent result is polished with each threshold in turn until a polish lands on
         a KKT point; only the grasps where none does run the rest of :func:`polish_schedule`
-        (about 5-20% of force-closure grasps on the YCB pools). Measured on 2,700 YCB grasps (L-inf,
-        L1, lam = 10, soft fingers), Q agrees with running every polish on every grasp to 6e-12
-        relative, for 1.4-3.2 polishes per grasp instead of 11.
+        (up to about 20% of force-closure grasps on the YCB pools): 1.4-3.2 polishes per grasp
+        instead of 11. On up to 512 force-closure grasps per object (L-inf, L1, lam = 10, soft
+        fingers), Q stays within 1.2e-8 relative of running every polish on every grasp.
         """
         # The block size follows the whole batch, not the open count: one program per chunk size.
         block = self.block(size, REFINE_BLOCK)
