@@ -257,8 +257,9 @@ def is_kkt_point(z: jax.Array, c: jax.Array, B: jax.Array, states, norm: str) ->
 
     Then ``Q u`` is a subgradient of ``h`` at ``u``: a convex combination of support points of
     the contacts (hinge weights in [0, 1], tangential forces inside their cones), so ``u`` is a
-    stationary point of ``h`` on the sphere and further polishes from nearby starts find the same
-    point. Only the start of the descent decides between such points.
+    stationary point of ``h`` on the sphere. On the YCB pools, the solver's other polishes improved
+    on such a point by at most 1.2e-8 relative: which stationary point is found is decided by the
+    descents' starts, not by the polish.
     """
     disk, hinge, _, apex = states
     n, m, _ = B.shape

@@ -140,16 +140,15 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
 
 def descend_candidates(
     grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
-) -> tuple[jax.Array, jax.Array]:
-    """Descend from the best of ``seeds`` ``(k, 6)``: the directions to polish ``(p, 6)``, best
-    first (``p = polish_candidates``), and the best direction met ``(6,)``."""
+) -> jax.Array:
+    """Descend from the best of ``seeds`` ``(k, 6)``; the directions to polish ``(p, 6)``, the best
+    direction met first (``p = polish_candidates``)."""
     c, B = contact_matrices(grasp, soft=soft)
     scale = _precondition(lever_arms(grasp))
     y0 = _unit(_best(seeds, c, B, norm, options.descent_starts) / scale)
     y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
     found = jnp.concatenate([seeds, _unit(scale * y)])
-    polish_from = _best(found, c, B, norm, options.polish_candidates)
-    return polish_from, polish_from[0]
+    return _best(found, c, B, norm, options.polish_candidates)
 
 
 def _value_or_inf(u: jax.Array, c: jax.Array, B: jax.Array, norm: str) -> jax.Array:
@@ -209,8 +208,8 @@ def refine_direction(
     grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
 ) -> jax.Array:
     """Descend from the best of ``seeds`` ``(k, 6)`` and polish; the best unit direction ``(6,)``."""
-    polish_from, best = descend_candidates(grasp, seeds, norm, soft, options)
-    return polish_rounds(grasp, polish_from, best, norm, soft, options)
+    polish_from = descend_candidates(grasp, seeds, norm, soft, options)
+    return polish_rounds(grasp, polish_from, polish_from[0], norm, soft, options)
 
 
 def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
@@ -260,9 +259,9 @@ def _candidates_batch(
     """The descents: directions to polish ``(b, p, 6)``, best first, and the best's value ``(b,)``."""
 
     def one(g: Grasp, s: jax.Array):
-        polish_from, best = descend_candidates(g, s, norm, soft, options)
+        polish_from = descend_candidates(g, s, norm, soft, options)
         c, B = contact_matrices(g, soft=soft)
-        return polish_from, _value_or_inf(best, c, B, norm)
+        return polish_from, _value_or_inf(polish_from[0], c, B, norm)
 
     return jax.vmap(one)(grasp, seeds)
 
@@ -447,7 +446,7 @@ class _Stages:
         dtype = np.asarray(one.contacts).dtype
         static = (self.norm, self.soft, self.options)
         seeds = np.zeros(jax.eval_shape(lambda g: _seed_batch(g, *static)[0], one).shape, dtype)
-        u = np.zeros((1, 6), dtype)
+        u = np.eye(1, 6, dtype=dtype)
         rest = (
             (),
             (seeds,),
@@ -458,9 +457,7 @@ class _Stages:
         if not self.sharded:  # one device: run each program once on padded copies
             runs = (self._seed, self._candidates, self._polish, self._value)
             for run, extra, per_device in zip(runs, rest, blocks, strict=True):
-                _in_blocks(
-                    lambda *xs, run=run: run(*xs), (one, *extra), self.block(size, per_device)
-                )
+                _in_blocks(run, (one, *extra), self.block(size, per_device))
             return
         # Several: compile ahead of time, without running.
         for run, extra, per_device in zip(self.sharded, rest, blocks, strict=True):

@@ -187,6 +187,16 @@ def test_staged_solve_matches_one_program(drill):
     np.testing.assert_allclose(staged, traced, rtol=1e-10, atol=0)
 
 
+def test_staged_polishes_match_every_polish_l1(drill):
+    """The staged solve stops polishing at a KKT point; the traced one runs every polish. With L1
+    (where ties make the contact states hardest to read) both give the same Q."""
+    c, n, com = drill["contacts"], drill["normals"], drill["com"]
+    staged = np.asarray(ferrari_canny(c, n, com, mu=0.3, norm="l1"))
+    traced = np.asarray(jax.jit(lambda c: ferrari_canny(c, n, com, mu=0.3, norm="l1"))(c))
+    assert np.all(staged > 0)
+    np.testing.assert_allclose(staged, traced, rtol=1e-8, atol=0)
+
+
 def test_gradient_matches_finite_differences(banana):
     """Envelope-theorem gradient vs central differences of the solver and of the CPU reference."""
     k = 0
