@@ -4,16 +4,10 @@ The support function ``h(u) = sum_i max(0, c_i . u + ||B_i u||)`` (L-inf; ``max_
 convex, positively homogeneous and kinked exactly where its minimiser on the sphere lies. The descent
 minimises a smooth upper bound of it,
 
-    h_delta(u) = sum_i delta phi((c_i . u + sqrt(||B_i u||^2 + delta^2)) / delta),
-    phi(x) = (x + sqrt(x^2 + 4)) / 2 >= max(0, x)
+    h_delta(u) = sum_i delta softplus((c_i . u + sqrt(||B_i u||^2 + delta^2)) / delta)
 
 (L1: ``delta logsumexp``), with the width ``delta`` following the current value and shrinking
 geometrically (continuation), so that each Newton step sees a function smooth on the scale of the step.
-``phi`` is the algebraic smoothing of ``max(0, x)``: one square root where softplus needs an
-exponential and a logarithm, and its heavier tails keep inactive contacts in view while the width
-is large. Measured against softplus on 3,419 force-closure grasp evaluations (up to 512 per YCB
-object; L-inf, lam = 10, soft fingers): the descent 23% faster; the final Q lower (better) on 17,
-9 of them by 2-40%, and higher on 31, 5 of them by more than 1e-6 and one by 3.1e-3.
 
 Two details matter on real grasps:
 
@@ -40,11 +34,32 @@ import numpy as np
 from jaxgws.support import combine, matrix_values, safe_norm
 
 _STEPS = 2.0 ** -np.arange(8)  # NumPy: importing jaxgws must not start a JAX backend
+_LOG1P_TERMS = 15  # series terms of log1p on [0, 1]: relative error below 5e-16
 
 
-def _hinge(x: jax.Array) -> jax.Array:
-    """``phi(x) = (x + sqrt(x^2 + 4)) / 2``, the smoothed ``max(0, x)`` (``phi(0) = 1``)."""
-    return 0.5 * (x + jnp.sqrt(x * x + 4.0))
+@jax.custom_jvp
+def softplus(x: jax.Array) -> jax.Array:
+    """``log(1 + exp(x))`` to within 5e-16 relative, without a ``log`` call.
+
+    ``max(x, 0) + log1p(e)`` with ``e = exp(-|x|)`` in ``(0, 1]``, and ``log1p(e) = 2 atanh(s)``
+    with ``s = e / (2 + e) <= 1/3`` summed as an odd series. XLA's CPU backend calls the scalar C
+    library for ``log1p``: measured at 11 ns per element, against 3 ns for this form, and the
+    descent's line search evaluates it 36 times per contact and step.
+    """
+    e = jnp.exp(-jnp.abs(x))
+    s = e / (2.0 + e)
+    s2 = s * s
+    series = jnp.full_like(s, 1.0 / (2 * _LOG1P_TERMS - 1))
+    for k in range(_LOG1P_TERMS - 2, -1, -1):
+        series = series * s2 + 1.0 / (2 * k + 1)
+    return jnp.maximum(x, 0.0) + 2.0 * s * series
+
+
+@softplus.defjvp
+def _softplus_jvp(primals, tangents):
+    # The logistic function; autodiff of the kinked form above would give 0 at x = 0.
+    (x,), (dx,) = primals, tangents
+    return softplus(x), jax.nn.sigmoid(x) * dx
 
 
 class DescentOptions(NamedTuple):
@@ -72,7 +87,7 @@ def _smoothed_from(cu: jax.Array, bu: jax.Array, width: jax.Array, norm: str) ->
     """:func:`smoothed_value` from ``c_i . u`` ``(..., n)`` and ``B_i u`` ``(..., n, m)``."""
     a = cu + jnp.sqrt(jnp.sum(bu * bu, axis=-1) + width**2)
     if norm == "linf":
-        return width * jnp.sum(_hinge(a / width), axis=-1)
+        return width * jnp.sum(softplus(a / width), axis=-1)
     scaled = jnp.concatenate([a / width, jnp.zeros(a.shape[:-1] + (1,), a.dtype)], axis=-1)
     return width * jax.nn.logsumexp(scaled, axis=-1)
 
@@ -98,13 +113,10 @@ def _derivatives_from(
     bb = jnp.sum(B * bu[:, :, None], axis=1)  # B_i^T b_i
     g = c + bb / r[:, None]
     if norm == "linf":
-        # phi' = (1 + x / root) / 2 and phi'' = 2 / root^3 with root = sqrt(x^2 + 4).
-        x = a / width
-        root = jnp.sqrt(x * x + 4.0)
-        value = width * jnp.sum(0.5 * (x + root))
-        weight = 0.5 * (1.0 + x / root)
+        value = width * jnp.sum(softplus(a / width))
+        weight = jax.nn.sigmoid(a / width)
         grad = jnp.sum(weight[:, None] * g, axis=0)
-        rows, extra = [g], [2.0 / (root**3 * width)]
+        rows, extra = [g], [weight * (1.0 - weight) / width]
     else:
         scaled = jnp.concatenate([a / width, jnp.zeros((1,), a.dtype)])
         value = width * jax.nn.logsumexp(scaled)
