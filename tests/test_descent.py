@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from jaxgws.descent import _trials, smoothed_derivatives, smoothed_value, softplus, spd_solve
+from jaxgws.support import combine, matrix_values
 
 
 @pytest.mark.parametrize("norm", ["linf", "l1"])
@@ -74,3 +75,17 @@ def test_softplus_matches_log1p_to_rounding():
     # Its autodiff gradient is the logistic function.
     grad = np.asarray(jax.vmap(jax.grad(softplus))(jnp.asarray(x[:100_001])))
     np.testing.assert_allclose(grad, 1.0 / (1.0 + np.exp(-x[:100_001])), rtol=1e-14, atol=1e-300)
+
+
+@pytest.mark.parametrize("norm", ["linf", "l1"])
+def test_smoothed_value_is_a_tight_upper_bound(norm):
+    """h <= h_delta <= h + 2 (n + 1) delta: the descent minimises an upper bound closing on h."""
+    rng = np.random.default_rng(3)
+    c = jnp.asarray(rng.normal(size=(4, 6)))
+    B = jnp.asarray(rng.normal(size=(4, 2, 6)))
+    for width in (1e-4, 1e-2, 1.0):
+        u = jnp.asarray(rng.normal(size=(200, 6)))
+        exact = jax.vmap(lambda v: combine(matrix_values(v, c, B), norm))(u)
+        smooth = jax.vmap(lambda v, w=width: smoothed_value(v, c, B, w, norm))(u)
+        assert np.all(np.asarray(smooth) >= np.asarray(exact))
+        assert np.all(np.asarray(smooth - exact) <= 2 * (4 + 1) * width)
