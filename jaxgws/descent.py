@@ -192,10 +192,15 @@ def descend(
     scale: jax.Array,
     norm: str,
     options: DescentOptions,
+    start: int | jax.Array = 0,
+    steps: int | jax.Array | None = None,
 ) -> jax.Array:
     """Run the continuation from the unit start ``y0`` ``(6,)``; returns the final unit ``y``.
 
-    ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``.
+    ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``. ``start`` and ``steps`` (either
+    may be traced) run Newton steps ``start, ..., start + steps - 1`` of the schedule only (steps
+    past its end leave ``y`` as it is): the width and floor depend on the step index and ``y``
+    alone, so the pieces of a split run compose into the whole run.
     """
 
     def derivatives(cu, bu, rho, u, width):
@@ -215,7 +220,8 @@ def descend(
         cu, bu = jnp.sum(c * u, axis=-1), jnp.sum(B * u, axis=-1)
         rho = jnp.sqrt(jnp.sum(u * u))
         exact = combine(cu + safe_norm(bu), norm) / rho
-        width = options.width_start * ratio**i * exact
+        k = jnp.asarray(i, y.dtype)  # a traced int32 step index would promote to float64
+        width = options.width_start * ratio**k * exact
         # A zero value means y already certifies Q = 0; keep the width positive for the algebra.
         width = jnp.maximum(width, jnp.finfo(y.dtype).tiny)
         value, grad, hess = derivatives(cu, bu, rho, u, width)
@@ -224,7 +230,7 @@ def descend(
         g = grad - y * jnp.sum(y * grad)
         hy = jnp.sum(hess * y, axis=1)
         curvature = hess - jnp.outer(y, hy) - jnp.outer(hy, y) + jnp.outer(y, y) * jnp.sum(y * hy)
-        floor = options.floor * floor_ratio**i
+        floor = options.floor * floor_ratio**k
         system = curvature + floor * value * project + jnp.outer(y, y)
         step = -spd_solve(system, g)
         length = jnp.linalg.norm(step)
@@ -234,4 +240,11 @@ def descend(
         better = (values[best] < value) & jnp.all(jnp.isfinite(trial[best]))
         return jnp.where(better, trial[best], y)
 
-    return jax.lax.fori_loop(0, options.iterations, newton, y0)
+    if steps is None:
+        return jax.lax.fori_loop(0, options.iterations, newton, y0)
+
+    def step(j: jax.Array, y: jax.Array) -> jax.Array:
+        i = start + j
+        return jnp.where(i < options.iterations, newton(i, y), y)
+
+    return jax.lax.fori_loop(0, steps, step, y0)

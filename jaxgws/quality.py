@@ -48,6 +48,11 @@ class SolverOptions(NamedTuple):
       random_starts: seeds kept from the best random directions.
       descent_starts: descents run from the best seeds (all pair screws are seeds too).
       descent: options of the smoothed Newton descent.
+      merge_at: descent steps after which the staged solve (concrete inputs) merges starts: a
+        start that lies within ``merge_distance`` (in preconditioned unit coordinates) of a
+        better-seeded start of its grasp is dropped, since from there on the two follow the same
+        path. Traced inputs descend every start to the end.
+      merge_distance: see ``merge_at``.
       polish_candidates: best descent results that are polished.
       polish_thresholds: state-detection tolerances tried for each polished candidate.
       polish_iterations: damped Newton steps of each polish.
@@ -60,6 +65,8 @@ class SolverOptions(NamedTuple):
     random_starts: int = 2
     descent_starts: int = 12
     descent: DescentOptions = DescentOptions()
+    merge_at: tuple[int, ...] = (10, 15, 20, 25)
+    merge_distance: float = 1e-4
     polish_candidates: int = 3
     polish_thresholds: tuple[float, ...] = (0.3, 0.1, 0.03)
     polish_iterations: int = 6
@@ -138,6 +145,25 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     )
 
 
+def _starts_from(seeds: jax.Array, values: jax.Array, scale: jax.Array, options: SolverOptions):
+    """The unit starts ``(S, 6)`` of the descents in preconditioned coordinates ``y`` (``u = s y``):
+    the best of ``seeds`` ``(k, 6)`` by their exact ``values`` ``(k,)``, best first."""
+    order = _lowest(values, min(options.descent_starts, seeds.shape[0]))
+    return _unit(seeds[order] / scale)
+
+
+def pick_candidates(
+    grasp: Grasp, seeds: jax.Array, y: jax.Array, norm: str, soft: bool, options: SolverOptions
+) -> jax.Array:
+    """The directions to polish ``(p, 6)``, the best first, among ``seeds`` ``(k, 6)`` and the
+    descended ``y`` ``(S, 6)`` (preconditioned; a non-finite row is a dropped start)."""
+    c, B = contact_matrices(grasp, soft=soft)
+    scale = _precondition(lever_arms(grasp))
+    kept = jnp.all(jnp.isfinite(y), axis=-1, keepdims=True)
+    found = jnp.concatenate([seeds, jnp.where(kept, _unit(scale * y), jnp.nan)])
+    return _best(found, c, B, norm, options.polish_candidates)
+
+
 def descend_candidates(
     grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
 ) -> jax.Array:
@@ -145,10 +171,10 @@ def descend_candidates(
     direction met first (``p = polish_candidates``)."""
     c, B = contact_matrices(grasp, soft=soft)
     scale = _precondition(lever_arms(grasp))
-    y0 = _unit(_best(seeds, c, B, norm, options.descent_starts) / scale)
+    values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
+    y0 = _starts_from(seeds, values, scale, options)
     y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
-    found = jnp.concatenate([seeds, _unit(scale * y)])
-    return _best(found, c, B, norm, options.polish_candidates)
+    return pick_candidates(grasp, seeds, y, norm, soft, options)
 
 
 def _value_or_inf(u: jax.Array, c: jax.Array, B: jax.Array, norm: str) -> jax.Array:
@@ -242,28 +268,50 @@ def _quality_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
 
 
 def _seed_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
-    """Seeds ``(b, k, 6)`` and the exact value of the best one ``(b,)``."""
+    """Seeds ``(b, k, 6)``, the best one ``(b, 6)`` and its exact value ``(b,)``, and the descents'
+    starts ``(b, S, 6)`` (preconditioned)."""
 
     def one(g: Grasp):
         seeds = seed_directions(g, norm, soft, options)
         c, B = contact_matrices(g, soft=soft)
-        best = _best(seeds, c, B, norm, 1)[0]
-        return seeds, best, combine(matrix_values(best, c, B), norm)
+        values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
+        y0 = _starts_from(seeds, values, _precondition(lever_arms(g)), options)
+        best = seeds[_lowest(values, 1)[0]]
+        return seeds, best, combine(matrix_values(best, c, B), norm), y0
 
     return jax.vmap(one)(grasp)
 
 
-def _candidates_batch(
-    grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
+def _descent_batch(
+    grasp: Grasp, y: jax.Array, span: jax.Array, norm: str, soft: bool, options: SolverOptions
 ):
-    """The descents: directions to polish ``(b, p, 6)``, best first, and the best's value ``(b,)``."""
+    """Descent steps ``span[0, 0]`` to ``span[0, 1] - 1`` (``span``: ``(b, 2)``, all rows equal)
+    of one start ``y`` ``(b, 6)`` per row (``grasp``: the start's grasp, one row per start): the
+    new ``y`` ``(b, 6)``."""
+    # One step range for the whole call: the width schedule stays a scalar per step (a per-row
+    # index would make it a per-row power).
+    start, stop = span[0, 0], span[0, 1]
 
-    def one(g: Grasp, s: jax.Array):
-        polish_from = descend_candidates(g, s, norm, soft, options)
+    def one(g: Grasp, y: jax.Array):
+        c, B = contact_matrices(g, soft=soft)
+        scale = _precondition(lever_arms(g))
+        return descend(y, c, B, scale, norm, options.descent, start, stop - start)
+
+    return jax.vmap(one)(grasp, y)
+
+
+def _candidates_batch(
+    grasp: Grasp, seeds: jax.Array, y: jax.Array, norm: str, soft: bool, options: SolverOptions
+):
+    """Directions to polish ``(b, p, 6)``, best first, from the seeds and the descended ``y``
+    ``(b, S, 6)``, and the best's value ``(b,)``."""
+
+    def one(g: Grasp, s: jax.Array, y: jax.Array):
+        polish_from = pick_candidates(g, s, y, norm, soft, options)
         c, B = contact_matrices(g, soft=soft)
         return polish_from, _value_or_inf(polish_from[0], c, B, norm)
 
-    return jax.vmap(one)(grasp, seeds)
+    return jax.vmap(one)(grasp, seeds, y)
 
 
 def _polish_batch(
@@ -298,6 +346,7 @@ _STATIC = ("norm", "soft", "options")
 _STAGE_FUNCTIONS = {
     "quality": (_quality_batch, _STATIC),
     "seed": (_seed_batch, _STATIC),
+    "descent": (_descent_batch, _STATIC),
     "candidates": (_candidates_batch, _STATIC),
     "polish": (_polish_batch, _STATIC),
     "value": (_value_batch, ("norm", "soft")),
@@ -315,6 +364,8 @@ def _program(stage: str, platform: str):
 # leave far fewer open grasps than a block, which then runs mostly padding. Measured against 256 on
 # 2 CPU devices: sampled batches up to 37% faster (banana), force-closure-only ones 7-12% slower.
 REFINE_BLOCK = 128
+# Starts per device per descent call.
+DESCENT_BLOCK = 1536
 # Grasps per device per seed call. The seed scoring's intermediates (block, ~1300 directions, n)
 # then stay in cache: 4,096 drill grasps on 2 CPU devices took 113 ms at 128, 261 ms at 1024.
 SEED_BLOCK = 128
@@ -347,20 +398,22 @@ def _in_blocks(fn, arrays: tuple, block: int) -> tuple:
     leading axis. Outputs come back as NumPy arrays, trimmed to the input length.
     """
     size = jax.tree_util.tree_leaves(arrays)[0].shape[0]
-    parts = []
+    outs = []
     for start in range(0, size, block):
         count = min(block, size - start)
         sub = jax.tree_util.tree_map(lambda x, s=start, k=count: x[s : s + k], arrays)
-        out = fn(*_pad_rows(sub, count, block))
-        parts.append([np.asarray(y)[:count] for y in out])
+        # Dispatched without waiting: the host slices the next block while this one runs.
+        outs.append((count, fn(*_pad_rows(sub, count, block))))
+    parts = [[np.asarray(y)[:count] for y in out] for count, out in outs]
     return tuple(np.concatenate(ys) for ys in zip(*parts, strict=True))
 
 
 class _Stages:
     """The staged solver's programs on ``devices``, in fixed blocks.
 
-    ``seed`` scores the seeds, ``candidates`` runs the descents, ``polish`` one polish with its KKT
-    test (every round of :func:`polish_schedule` runs through it), ``value`` the final exact value.
+    ``seed`` scores the seeds, ``descent`` runs a piece of the descents (one row per start),
+    ``candidates`` picks the directions to polish, ``polish`` one polish with its KKT test (every
+    round of :func:`polish_schedule` runs through it), ``value`` the final exact value.
 
     On one device the jitted programs run as they are. On several, each block is split evenly
     over a 1-D mesh and every device runs the single-device program on its share
@@ -372,7 +425,12 @@ class _Stages:
         self.norm, self.soft, self.options, self.devices = norm, soft, options, devices
         self.sharded: list = []  # the ShardedBatchFn of each stage, when there are several devices
         self._seed = self._place("seed", lambda f, g: f(g, norm, soft, options))
-        self._candidates = self._place("candidates", lambda f, g, s: f(g, s, norm, soft, options))
+        self._descent = self._place(
+            "descent", lambda f, g, y, start: (f(g, y, start, norm, soft, options),)
+        )
+        self._candidates = self._place(
+            "candidates", lambda f, g, s, y: f(g, s, y, norm, soft, options)
+        )
         self._polish = self._place(
             "polish", lambda f, g, u, t, local: f(g, u, t, local, norm, soft, options)
         )
@@ -396,7 +454,7 @@ class _Stages:
             compiler_options=options_for(platform),
         )
         self.sharded.append(run)
-        return lambda g, *rest: run(*g, *rest)
+        return lambda g, *rest: run.dispatch(*g, *rest)
 
     def block(self, size: int, per_device: int) -> int:
         """Rows per call for a batch of ``size``: ``per_device`` (or fewer) on every device."""
@@ -406,7 +464,29 @@ class _Stages:
     def seed(self, grasp: Grasp, size: int) -> tuple:
         return _in_blocks(self._seed, (grasp,), self.block(size, SEED_BLOCK))
 
-    def refine(self, grasp: Grasp, seeds: np.ndarray, size: int) -> np.ndarray:
+    def descend(self, grasp: Grasp, starts: np.ndarray, size: int) -> np.ndarray:
+        """The descended starts ``(b, S, 6)`` of ``starts`` ``(b, S, 6)``; NaN rows: dropped ones.
+
+        The descents run on the starts still kept, one row per start, in pieces that end at
+        the steps of ``merge_at``; after each piece, :func:`merge_starts` drops the starts that
+        have joined the path of a better-seeded start of their grasp.
+        """
+        y, kept = starts.copy(), np.ones(starts.shape[:2], bool)
+        count = starts.shape[1]
+        # The block follows the whole batch (one program per chunk size), not the kept count.
+        block = self.block(size * count, DESCENT_BLOCK)
+        steps = self.options.descent.iterations
+        ends = sorted({min(max(k, 1), steps) for k in self.options.merge_at} | {steps})
+        for start, stop in zip([0, *ends[:-1]], ends, strict=True):
+            rows, cols = np.nonzero(kept)
+            lanes = jax.tree_util.tree_map(lambda x, r=rows: x[r], grasp)
+            span = np.tile(np.array([start, stop], np.int32), (rows.size, 1))
+            (y[rows, cols],) = _in_blocks(self._descent, (lanes, y[rows, cols], span), block)
+            if stop < steps:
+                kept = merge_starts(y, kept, self.options.merge_distance)
+        return np.where(kept[..., None], y, np.nan)
+
+    def refine(self, grasp: Grasp, seeds: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
         """The solver's direction ``(b, 6)`` for every grasp, polishing only while it pays.
 
         The best descent result is polished with each threshold in turn until a polish lands on
@@ -417,7 +497,8 @@ class _Stages:
         """
         # The block size follows the whole batch, not the open count: one program per chunk size.
         block = self.block(size, REFINE_BLOCK)
-        polish_from, value = _in_blocks(self._candidates, (grasp, seeds), block)
+        found = self.descend(grasp, starts, size)
+        polish_from, value = _in_blocks(self._candidates, (grasp, seeds, found), block)
         best, last = polish_from[:, 0].copy(), polish_from[:, 0].copy()
         schedule = polish_schedule(polish_from.shape[1], self.options)
         first = len(self.options.polish_thresholds)  # candidate 0 with every threshold
@@ -445,24 +526,44 @@ class _Stages:
         # Stand-ins of the right shapes for every stage's arrays after the grasp, in _place order.
         dtype = np.asarray(one.contacts).dtype
         static = (self.norm, self.soft, self.options)
-        seeds = np.zeros(jax.eval_shape(lambda g: _seed_batch(g, *static)[0], one).shape, dtype)
+        shapes = jax.eval_shape(lambda g: _seed_batch(g, *static), one)
+        seeds, starts = np.zeros(shapes[0].shape, dtype), np.zeros(shapes[3].shape, dtype)
         u = np.eye(1, 6, dtype=dtype)
+        count = starts.shape[1]
         rest = (
             (),
-            (seeds,),
+            (u, np.array([[0, 1]], np.int32)),
+            (seeds, np.full(starts.shape, 1.0 / 6**0.5, dtype)),
             (u, np.full(1, self.options.polish_thresholds[0], dtype), np.zeros(1, bool)),
             (u,),
         )
-        blocks = (SEED_BLOCK, REFINE_BLOCK, REFINE_BLOCK, SEED_BLOCK)
+        blocks = (
+            self.block(size, SEED_BLOCK),
+            self.block(size * count, DESCENT_BLOCK),
+            self.block(size, REFINE_BLOCK),
+            self.block(size, REFINE_BLOCK),
+            self.block(size, SEED_BLOCK),
+        )
         if not self.sharded:  # one device: run each program once on padded copies
-            runs = (self._seed, self._candidates, self._polish, self._value)
-            for run, extra, per_device in zip(runs, rest, blocks, strict=True):
-                _in_blocks(run, (one, *extra), self.block(size, per_device))
+            runs = (self._seed, self._descent, self._candidates, self._polish, self._value)
+            for run, extra, block in zip(runs, rest, blocks, strict=True):
+                _in_blocks(run, (one, *extra), block)
             return
         # Several: compile ahead of time, without running.
-        for run, extra, per_device in zip(self.sharded, rest, blocks, strict=True):
-            g, *arrays = _pad_rows((one, *extra), 1, self.block(size, per_device))
+        for run, extra, block in zip(self.sharded, rest, blocks, strict=True):
+            g, *arrays = _pad_rows((one, *extra), 1, block)
             run.compile(*g, *arrays)
+
+
+def merge_starts(y: np.ndarray, kept: np.ndarray, distance: float) -> np.ndarray:
+    """``kept`` ``(b, S)`` less every start whose ``y`` ``(b, S, 6)`` lies within ``distance`` of
+    a kept start of its grasp ranked before it (starts are ranked by their seed's value)."""
+    # The y are unit vectors: ||y_s - y_r||^2 = 2 - 2 y_s . y_r, from one batched Gram product.
+    near = 1.0 - np.matmul(y, np.swapaxes(y, 1, 2)) < 0.5 * distance**2
+    kept = kept.copy()
+    for s in range(1, y.shape[1]):
+        kept[:, s] &= ~np.any(near[:, s, :s] & kept[:, :s], axis=1)
+    return kept
 
 
 @functools.lru_cache(maxsize=32)
@@ -503,10 +604,10 @@ def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, dev
     stages = _stages(norm, soft, options, devices)
     # Host-side gathers in NumPy: indexing device arrays would compile a program per shape.
     grasp = jax.tree_util.tree_map(np.asarray, grasp)
-    seeds, u, value = stages.seed(grasp, size)
+    seeds, u, value, starts = stages.seed(grasp, size)
     open_ = np.flatnonzero(~(value <= options.force_closure_tol))
     if open_.size:
-        sub = jax.tree_util.tree_map(lambda x: x[open_], (grasp, seeds))
+        sub = jax.tree_util.tree_map(lambda x: x[open_], (grasp, seeds, starts))
         u[open_] = stages.refine(*sub, size)
     q = stages.value(grasp, u, size)
     closure = q > options.force_closure_tol

@@ -168,10 +168,10 @@ class ShardedBatchFn:
         device count) so that a short last chunk reuses the executable of the full ones.
         """
         padded, n = self._prepare(arrays, size)
-        exe = self.compile(*padded)
         if not self.serial:
-            out = exe(*[jax.device_put(a, self.sharding) for a in padded])
+            out = self._run(padded)
             return jax.tree_util.tree_map(lambda y: np.asarray(y)[:n], out)
+        exe = self.compile(*padded)
         rows = padded[0].shape[0] // self.n_devices
         parts = []
         for start in range(0, n, rows):  # slices made only of padding are skipped
@@ -179,6 +179,17 @@ class ShardedBatchFn:
             # Converting to NumPy waits for this slice before the next one is dispatched.
             parts.append(jax.tree_util.tree_map(np.asarray, exe(*chunk)))
         return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys)[:n], *parts)
+
+    def _run(self, padded: list[np.ndarray]) -> Any:
+        exe = self.compile(*padded)
+        return exe(*[jax.device_put(a, self.sharding) for a in padded])
+
+    def dispatch(self, *arrays: Any) -> Any:
+        """Outputs of ``fn`` as (padded) JAX arrays, without waiting for them: a caller can
+        prepare its next batch while this one runs. Concurrent mode only (``serial=False``)."""
+        if self.serial:
+            raise ValueError("dispatch needs serial=False: serial slices wait for each other")
+        return self._run(self._prepare(arrays, None)[0])
 
 
 def sharded(
