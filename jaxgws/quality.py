@@ -32,7 +32,7 @@ from jaxgws import starts
 from jaxgws.descent import DescentOptions, descend, exact_value
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
 from jaxgws.polish import multipliers, polish, polish_certified
-from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values
+from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values, safe_norm
 from jaxgws.xla_options import options_for
 
 METHODS = ("exact", "cbf", "qhull")
@@ -112,9 +112,12 @@ def _lowest(values: jax.Array, k: int) -> jax.Array:
     """
     big = jnp.finfo(values.dtype).max
     values = jnp.where(jnp.isfinite(values), jnp.minimum(values, big), big)
+    index = jnp.arange(values.shape[0])
     picked = []
     for _ in range(k):
-        i = jnp.argmin(values)
+        # argmin as two plain reductions: XLA's CPU code for the variadic (value, index) reduce
+        # of argmin is several times slower.
+        i = jnp.min(jnp.where(values == jnp.min(values), index, values.shape[0]))
         picked.append(i)
         values = values.at[i].set(jnp.inf)  # above ``big``: never picked again while others remain
     return jnp.stack(picked)
@@ -134,12 +137,21 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     c, B = contact_matrices(grasp, soft=soft)
     arms = lever_arms(grasp)
     randoms = starts.random_directions(options.random_directions, c.dtype)
-    screws = starts.contact_screws(arms, options.screw_axes)
-    best_screws = jax.vmap(lambda s: _best(_unit(s), c, B, norm, options.screw_starts))(screws)
+    axes = starts.lattice_axes(options.screw_axes, c.dtype)
+    rows, n = jnp.concatenate([c, B.reshape(-1, 6)]), c.shape[0]
+
+    def best_screws(arm: jax.Array) -> jax.Array:
+        """The best ``screw_starts`` unit screws about the contact at lever ``arm``."""
+        products, size = starts.screw_products(rows, arm, axes)
+        values = products[:, :n] + safe_norm(products[:, n:].reshape(axes.shape[0], n, -1))
+        h = jax.vmap(lambda v: combine(v, norm))(values) / size
+        picked = _lowest(h, min(options.screw_starts, axes.shape[0]))
+        return _unit(jax.vmap(lambda e: starts.screw(e, arm))(axes[picked]))
+
     return jnp.concatenate(
         [
             _unit(starts.pair_axes(arms)),
-            _unit(best_screws).reshape(-1, 6),
+            jax.vmap(best_screws)(arms).reshape(-1, 6),
             _best(randoms, c, B, norm, options.random_starts),
         ]
     )

@@ -51,10 +51,23 @@ def pair_axes(arms: jax.Array) -> jax.Array:
     return jax.vmap(screw)(axes, through)
 
 
-def contact_screws(arms: jax.Array, count: int) -> jax.Array:
-    """``(n, count, 6)`` screws about each contact, axes on a fixed lattice of ``count`` points."""
-    axes = jnp.asarray(_sphere_points(count, 3, 0), dtype=arms.dtype)
-    return jax.vmap(lambda arm: jax.vmap(lambda e: screw(e, arm))(axes))(arms)
+def lattice_axes(count: int, dtype: jnp.dtype) -> jax.Array:
+    """``(count, 3)`` unit axes of the contact screws: a fixed lattice on the sphere."""
+    return jnp.asarray(_sphere_points(count, 3, 0), dtype=dtype)
+
+
+def screw_products(rows: jax.Array, arm: jax.Array, axes: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``a . u`` ``(count, r)`` for every row ``a`` of ``rows`` ``(r, 6)`` and every screw
+    ``u = screw(e, arm)`` with ``e`` in ``axes`` ``(count, 3)``, and ``||u||`` ``(count,)``.
+
+    With ``a = (a_f, a_t)``: ``a . u = e . (a_t - arm x a_f)``, so no screw is formed: each
+    product is a 3-term dot product with a fixed axis (half the multiplications of scoring the
+    6-vectors). ``||u||^2 = 1 + ||arm||^2 - (e . arm)^2`` for a unit ``e``.
+    """
+    w = rows[:, 3:] - jnp.cross(arm, rows[:, :3])
+    products = sum(axes[:, k : k + 1] * w[None, :, k] for k in range(3))
+    along = jnp.sum(axes * arm, axis=-1)
+    return products, jnp.sqrt(1.0 + jnp.sum(arm * arm) - along**2)
 
 
 def random_directions(count: int, dtype: jnp.dtype) -> jax.Array:
