@@ -376,8 +376,10 @@ def _program(stage: str, platform: str):
 # leave far fewer open grasps than a block, which then runs mostly padding. Measured against 256 on
 # 2 CPU devices: sampled batches up to 37% faster (banana), force-closure-only ones 7-12% slower.
 REFINE_BLOCK = 128
-# Starts per device per descent call.
-DESCENT_BLOCK = 1536
+# Starts per device per descent call (one row per start). Measured on 4,096 force-closure drill
+# grasps on 2 CPU devices, against 1536: 3-4% faster (fewer calls, each with a fixed cost), and
+# the same on sampled candidates within the noise.
+DESCENT_BLOCK = 3072
 # Grasps per device per seed call. The seed scoring's intermediates (block, ~1300 directions, n)
 # then stay in cache: 4,096 drill grasps on 2 CPU devices took 113 ms at 128, 261 ms at 1024.
 SEED_BLOCK = 128

@@ -89,3 +89,33 @@ def test_smoothed_value_is_a_tight_upper_bound(norm):
         smooth = jax.vmap(lambda v, w=width: smoothed_value(v, c, B, w, norm))(u)
         assert np.all(np.asarray(smooth) >= np.asarray(exact))
         assert np.all(np.asarray(smooth - exact) <= 2 * (4 + 1) * width)
+
+
+def test_descent_pieces_compose_into_the_whole_run():
+    """The staged solve runs the descent in pieces; they must give the whole run's direction."""
+    from conftest import load_certified
+
+    from jaxgws.descent import DescentOptions, descend
+    from jaxgws.grasp import make_grasp
+    from jaxgws.quality import _precondition
+    from jaxgws.support import contact_matrices, lever_arms
+
+    d = load_certified("035_power_drill_n4_linf_ts1")
+    grasp = make_grasp(d["contacts"][:6], d["normals"][:6], d["com"], mu=0.3).flatten()
+    options = DescentOptions()
+    y0 = jnp.asarray(np.random.default_rng(3).normal(size=6))
+    y0 = y0 / jnp.linalg.norm(y0)
+
+    def run(g, pieces):
+        c, B = contact_matrices(g)
+        scale = _precondition(lever_arms(g))
+        y = y0
+        for start, steps in pieces:
+            y = descend(y, c, B, scale, "linf", options, jnp.int32(start), jnp.int32(steps))
+        return y, descend(y0, c, B, scale, "linf", options)
+
+    # The last piece runs past the schedule's end: those steps must leave y as it is.
+    split, whole = jax.jit(jax.vmap(lambda g: run(g, [(0, 10), (10, 5), (15, 30)])))(grasp)
+    np.testing.assert_allclose(np.asarray(split), np.asarray(whole), atol=1e-12)
+    short, _ = jax.jit(jax.vmap(lambda g: run(g, [(0, 10)])))(grasp)
+    assert np.max(np.abs(np.asarray(short) - np.asarray(whole))) > 1e-6  # the pieces matter

@@ -18,6 +18,7 @@ from jaxgws.quality import (
     _program,
     compile_for,
     ferrari_canny,
+    merge_starts,
     quality,
 )
 from jaxgws.reference import certified_q
@@ -195,6 +196,22 @@ def test_staged_polishes_match_every_polish_l1(drill):
     traced = np.asarray(jax.jit(lambda c: ferrari_canny(c, n, com, mu=0.3, norm="l1"))(c))
     assert np.all(staged > 0)
     np.testing.assert_allclose(staged, traced, rtol=1e-8, atol=0)
+
+
+def test_merge_starts_drops_followers_of_kept_starts_only():
+    """A start is dropped when it is within the distance of a kept start ranked before it; a start
+    near a dropped one only is kept, and a start dropped before stays dropped."""
+
+    def unit(x):
+        return np.asarray(x, float) / np.linalg.norm(x)
+
+    e = np.eye(6)
+    y = np.stack([e[0], unit(e[0] + 6e-5 * e[1]), e[2], unit(e[0] + 1.2e-4 * e[1]), e[3]])[None]
+    kept = np.array([[True, True, True, True, False]])
+    merged = merge_starts(y, kept, 1e-4)
+    assert merged.tolist() == [[True, False, True, True, False]]
+    assert merge_starts(y, kept, 1e-5).tolist() == kept.tolist()
+    assert merge_starts(y, kept, 2.0).tolist() == [[True, False, False, False, False]]
 
 
 def test_gradient_matches_finite_differences(banana):
