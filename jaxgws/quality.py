@@ -380,6 +380,9 @@ REFINE_BLOCK = 128
 # grasps on 2 CPU devices, against 1536: 3-4% faster (fewer calls, each with a fixed cost), and
 # the same on sampled candidates within the noise.
 DESCENT_BLOCK = 3072
+# A piece with fewer starts than half a block runs in blocks this many times smaller: sampled
+# batches leave few open grasps (4,096 drill candidates: about 4,000 starts, 1,000 after merging).
+DESCENT_SHRINK = 8
 # Grasps per device per seed call. The seed scoring's intermediates (block, ~1300 directions, n)
 # then stay in cache: 4,096 drill grasps on 2 CPU devices took 113 ms at 128, 261 ms at 1024.
 SEED_BLOCK = 128
@@ -470,6 +473,14 @@ class _Stages:
         self.sharded.append(run)
         return lambda g, *rest: run.dispatch(*g, *rest)
 
+    def descent_blocks(self, size: int, count: int) -> tuple[int, int]:
+        """The two descent block sizes of a batch of ``size`` grasps with ``count`` starts each.
+
+        They follow the whole batch, not the open count: two programs per chunk size.
+        """
+        big = self.block(size * count, DESCENT_BLOCK)
+        return big, self.block(size * count, max(DESCENT_BLOCK // DESCENT_SHRINK, 1))
+
     def block(self, size: int, per_device: int) -> int:
         """Rows per call for a batch of ``size``: ``per_device`` (or fewer) on every device."""
         count = len(self.devices)
@@ -486,15 +497,14 @@ class _Stages:
         have joined the path of a better-seeded start of their grasp.
         """
         y, kept = starts.copy(), np.ones(starts.shape[:2], bool)
-        count = starts.shape[1]
-        # The block follows the whole batch (one program per chunk size), not the kept count.
-        block = self.block(size * count, DESCENT_BLOCK)
+        big, small = self.descent_blocks(size, starts.shape[1])
         steps = self.options.descent.iterations
         ends = sorted({min(max(k, 1), steps) for k in self.options.merge_at} | {steps})
         for start, stop in zip([0, *ends[:-1]], ends, strict=True):
             rows, cols = np.nonzero(kept)
             lanes = jax.tree_util.tree_map(lambda x, r=rows: x[r], grasp)
             span = np.tile(np.array([start, stop], np.int32), (rows.size, 1))
+            block = big if 2 * rows.size >= big else small
             (y[rows, cols],) = _in_blocks(self._descent, (lanes, y[rows, cols], span), block)
             if stop < steps:
                 kept = merge_starts(y, kept, self.options.merge_distance)
@@ -552,21 +562,20 @@ class _Stages:
             (u,),
         )
         blocks = (
-            self.block(size, SEED_BLOCK),
-            self.block(size * count, DESCENT_BLOCK),
-            self.block(size, REFINE_BLOCK),
-            self.block(size, REFINE_BLOCK),
-            self.block(size, SEED_BLOCK),
+            (self.block(size, SEED_BLOCK),),
+            self.descent_blocks(size, count),
+            (self.block(size, REFINE_BLOCK),),
+            (self.block(size, REFINE_BLOCK),),
+            (self.block(size, SEED_BLOCK),),
         )
-        if not self.sharded:  # one device: run each program once on padded copies
-            runs = (self._seed, self._descent, self._candidates, self._polish, self._value)
-            for run, extra, block in zip(runs, rest, blocks, strict=True):
-                _in_blocks(run, (one, *extra), block)
-            return
-        # Several: compile ahead of time, without running.
-        for run, extra, block in zip(self.sharded, rest, blocks, strict=True):
-            g, *arrays = _pad_rows((one, *extra), 1, block)
-            run.compile(*g, *arrays)
+        runs = (self._seed, self._descent, self._candidates, self._polish, self._value)
+        for i, (extra, sizes) in enumerate(zip(rest, blocks, strict=True)):
+            for block in sorted(set(sizes)):
+                if not self.sharded:  # one device: run the program once on padded copies
+                    _in_blocks(runs[i], (one, *extra), block)
+                else:  # several: compile ahead of time, without running
+                    g, *arrays = _pad_rows((one, *extra), 1, block)
+                    self.sharded[i].compile(*g, *arrays)
 
 
 def merge_starts(y: np.ndarray, kept: np.ndarray, distance: float) -> np.ndarray:
