@@ -157,11 +157,10 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     )
 
 
-def _starts_from(seeds: jax.Array, values: jax.Array, scale: jax.Array, options: SolverOptions):
-    """The unit starts ``(S, 6)`` of the descents in preconditioned coordinates ``y`` (``u = s y``):
-    the best of ``seeds`` ``(k, 6)`` by their exact ``values`` ``(k,)``, best first."""
-    order = _lowest(values, min(options.descent_starts, seeds.shape[0]))
-    return _unit(seeds[order] / scale)
+def _start_order(values: jax.Array, options: SolverOptions) -> jax.Array:
+    """Indices ``(S,)`` of the seeds the descents start from, by their exact ``values`` ``(k,)``,
+    best first; the descents run in ``y = u / s`` (``_unit(seeds[order] / scale)``)."""
+    return _lowest(values, min(options.descent_starts, values.shape[0]))
 
 
 def pick_candidates(
@@ -184,7 +183,7 @@ def descend_candidates(
     c, B = contact_matrices(grasp, soft=soft)
     scale = _precondition(lever_arms(grasp))
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
-    y0 = _starts_from(seeds, values, scale, options)
+    y0 = _unit(seeds[_start_order(values, options)] / scale)
     y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
     return pick_candidates(grasp, seeds, y, norm, soft, options)
 
@@ -287,8 +286,9 @@ def _seed_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
         seeds = seed_directions(g, norm, soft, options)
         c, B = contact_matrices(g, soft=soft)
         values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
-        y0 = _starts_from(seeds, values, _precondition(lever_arms(g)), options)
-        best = seeds[_lowest(values, 1)[0]]
+        order = _start_order(values, options)  # its first is the best seed
+        y0 = _unit(seeds[order] / _precondition(lever_arms(g)))
+        best = seeds[order[0]]
         return seeds, best, combine(matrix_values(best, c, B), norm), y0
 
     return jax.vmap(one)(grasp)
