@@ -21,6 +21,12 @@ Two details matter on real grasps:
   eigenvalues grow like ``1 / delta``; the added ``floor * h`` keeps flat directions to a step of the
   right size as ``delta -> 0``. Measured on 2,048 YCB grasps, floor 3 found the best basin more often
   than the saddle-free step with an eigenvalue floor, at about half the cost.
+* The continuation advances one level per accepted step and gives ``backtrack`` levels back after a
+  step that lowers nothing. On grasps barely in force closure the value falls by orders of magnitude
+  in a few steps and the width with it: a schedule tied to the step count left every start stalled
+  at a kink far from the minimiser, its Newton step hundreds of times longer than the distance to
+  the minimiser and every line-search trial higher. On the dev pools (512 force-closure grasps per
+  object and case) that stall put 19 of 4,572 results more than 1% above Q; backing off leaves 2.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import numpy as np
 
 from jaxgws.support import combine, matrix_values, safe_norm
 
+_FLAT = 1e-9  # line-search trials within this relative margin above the value count as level
 _STEPS = 2.0 ** -np.arange(8)  # NumPy: importing jaxgws must not start a JAX backend
 _LOG1P_TERMS = 15  # series terms of log1p on [0, 1]: relative error below 5e-16
 _EXP_TERMS = 13  # Taylor terms of exp on [-ln 2 / 2, ln 2 / 2]: relative error below 3e-16
@@ -122,12 +129,15 @@ class DescentOptions(NamedTuple):
 
     Attributes:
       iterations: Newton steps per start.
-      width_start: initial smoothing width, relative to the current value.
-      width_end: final smoothing width, relative to the current value.
-      floor: curvature added in every tangent direction, relative to the current value, at the
-        first step; it moves geometrically to ``floor_end`` at the last step.
-      floor_end: the same at the last step.
+      width_start: smoothing width at continuation level 0, relative to the current value.
+      width_end: the same at level ``iterations - 1``, which a start reaches at its last step if
+        every step found a lower value; the width moves geometrically between the two.
+      floor: curvature added in every tangent direction, relative to the current value, at
+        level 0; it moves geometrically to ``floor_end`` with the level.
+      floor_end: the same at level ``iterations - 1``.
       max_step: largest step on the sphere (radians, in preconditioned coordinates).
+      backtrack: continuation levels given back (down to 0) after a step in which no trial
+        lowered the value; each accepted step advances one level.
     """
 
     iterations: int = 40
@@ -136,6 +146,7 @@ class DescentOptions(NamedTuple):
     floor: float = 3.0
     floor_end: float = 1.0
     max_step: float = 0.5
+    backtrack: float = 2.0
 
 
 def _smoothed_from(cu: jax.Array, bu: jax.Array, width: jax.Array, norm: str) -> jax.Array:
@@ -243,66 +254,97 @@ def _trials(y, step, u, cu, bu, c, B, scale, width, norm):
     return trial, _smoothed_from(cu_t, bu_t, width, norm) / (rho_t / size)
 
 
-def descend(
-    y0: jax.Array,
+def _exp_schedule(x: jax.Array) -> jax.Array:
+    """``exp(x)`` of a schedule exponent; ``x <= 0`` unless the options grow the width or floor."""
+    if x.dtype == jnp.float64:
+        return jnp.where(x <= 0, exp_nonpositive(jnp.minimum(x, 0.0)), jnp.exp(x))
+    return jnp.exp(x)
+
+
+def _newton(
+    y: jax.Array,
+    level: jax.Array,
     c: jax.Array,
     B: jax.Array,
     scale: jax.Array,
     norm: str,
     options: DescentOptions,
-    start: int | jax.Array = 0,
-    steps: int | jax.Array | None = None,
-) -> jax.Array:
-    """Run the continuation from the unit start ``y0`` ``(6,)``; returns the final unit ``y``.
+) -> tuple[jax.Array, jax.Array]:
+    """One Newton step of the continuation at ``level``: the new unit ``y`` and level."""
+    last = max(options.iterations - 1, 1)
+    # Per-row powers of the schedule's ratios, as exponentials (XLA's pow is a scalar call).
+    log_ratio = math.log(options.width_end / options.width_start) / last
+    log_floor_ratio = math.log(options.floor_end / options.floor) / last
+    # c_i . u and B_i u at u = s y serve the exact value, the derivatives and the line search.
+    u = scale * y
+    cu, bu = jnp.sum(c * u, axis=-1), jnp.sum(B * u, axis=-1)
+    rho = jnp.sqrt(jnp.sum(u * u))
+    exact = combine(cu + safe_norm(bu), norm) / rho
+    width = options.width_start * _exp_schedule(level * log_ratio) * exact
+    # A zero value means y already certifies Q = 0; keep the width positive for the algebra.
+    width = jnp.maximum(width, jnp.finfo(y.dtype).tiny)
+    # Value and gradient in y of f(y) = h_delta(s y) / ||s y||, and the curvature of the convex
+    # model h_delta(s y) / ||s y|| with the norm frozen.
+    h, gh, hh = _derivatives_from(cu, bu, c, B, width, norm)
+    value = h / rho
+    grad = scale * (gh / rho - h * u / rho**3)
+    hess = scale[:, None] * (hh / rho) * scale[None, :]
+    project = jnp.eye(6, dtype=y.dtype) - jnp.outer(y, y)
+    # P grad and P H P with P = I - y y^T, written out (see ``support.matrix_values``).
+    g = grad - y * jnp.sum(y * grad)
+    hy = jnp.sum(hess * y, axis=1)
+    curvature = hess - jnp.outer(y, hy) - jnp.outer(hy, y) + jnp.outer(y, y) * jnp.sum(y * hy)
+    floor = options.floor * _exp_schedule(level * log_floor_ratio)
+    system = curvature + floor * value * project + jnp.outer(y, y)
+    step = -spd_solve(system, g)
+    length = jnp.linalg.norm(step)
+    step = step * jnp.minimum(1.0, options.max_step / jnp.maximum(length, 1e-300))
+    trial, values = _trials(y, step, u, cu, bu, c, B, scale, width, norm)
+    best = jnp.argmin(values)
+    finite = jnp.all(jnp.isfinite(trial[best]))
+    better = (values[best] < value) & finite
+    # Every trial clearly higher: y sits at a kink the width no longer resolves, so smooth more
+    # (the width grows back) instead of stalling. Trials level with y within rounding mean y has
+    # converged at this width: go on, so that rounding cannot move the schedule.
+    stalled = ~(values[best] <= value * (1.0 + _FLAT)) | ~finite
+    level = jnp.where(stalled, jnp.maximum(level - options.backtrack, 0.0), level + 1.0)
+    return jnp.where(better, trial[best], y), level
 
-    ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``. ``start`` and ``steps`` (either
-    may be traced) run Newton steps ``start, ..., start + steps - 1`` of the schedule only (steps
-    past its end leave ``y`` as it is): the width and floor depend on the step index and ``y``
-    alone, so the pieces of a split run compose into the whole run.
+
+def descend(
+    y0: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: str, options: DescentOptions
+) -> jax.Array:
+    """Run the whole continuation from the unit start ``y0`` ``(6,)``; returns the final unit ``y``.
+
+    ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``.
     """
 
-    def derivatives(cu, bu, rho, u, width):
-        """Value and gradient in ``y`` of ``f(y) = h_delta(s y) / ||s y||``, and the curvature of
-        the convex model ``h_delta(s y) / ||s y||`` with the norm frozen (``u = s y``)."""
-        h, gh, hh = _derivatives_from(cu, bu, c, B, width, norm)
-        gu = gh / rho - h * u / rho**3
-        return h / rho, scale * gu, scale[:, None] * (hh / rho) * scale[None, :]
+    def step(i: jax.Array, state):
+        return _newton(*state, c, B, scale, norm, options)
 
-    last = max(options.iterations - 1, 1)
-    ratio = (options.width_end / options.width_start) ** (1.0 / last)
-    floor_ratio = (options.floor_end / options.floor) ** (1.0 / last)
+    level = jnp.zeros((), y0.dtype)
+    return jax.lax.fori_loop(0, options.iterations, step, (y0, level))[0]
 
-    def newton(i: jax.Array, y: jax.Array) -> jax.Array:
-        # c_i . u and B_i u at u = s y serve the exact value, the derivatives and the line search.
-        u = scale * y
-        cu, bu = jnp.sum(c * u, axis=-1), jnp.sum(B * u, axis=-1)
-        rho = jnp.sqrt(jnp.sum(u * u))
-        exact = combine(cu + safe_norm(bu), norm) / rho
-        k = jnp.asarray(i, y.dtype)  # a traced int32 step index would promote to float64
-        width = options.width_start * ratio**k * exact
-        # A zero value means y already certifies Q = 0; keep the width positive for the algebra.
-        width = jnp.maximum(width, jnp.finfo(y.dtype).tiny)
-        value, grad, hess = derivatives(cu, bu, rho, u, width)
-        project = jnp.eye(6, dtype=y.dtype) - jnp.outer(y, y)
-        # P grad and P H P with P = I - y y^T, written out (see ``support.matrix_values``).
-        g = grad - y * jnp.sum(y * grad)
-        hy = jnp.sum(hess * y, axis=1)
-        curvature = hess - jnp.outer(y, hy) - jnp.outer(hy, y) + jnp.outer(y, y) * jnp.sum(y * hy)
-        floor = options.floor * floor_ratio**k
-        system = curvature + floor * value * project + jnp.outer(y, y)
-        step = -spd_solve(system, g)
-        length = jnp.linalg.norm(step)
-        step = step * jnp.minimum(1.0, options.max_step / jnp.maximum(length, 1e-300))
-        trial, values = _trials(y, step, u, cu, bu, c, B, scale, width, norm)
-        best = jnp.argmin(values)
-        better = (values[best] < value) & jnp.all(jnp.isfinite(trial[best]))
-        return jnp.where(better, trial[best], y)
 
-    if steps is None:
-        return jax.lax.fori_loop(0, options.iterations, newton, y0)
+def descend_steps(
+    y: jax.Array,
+    level: jax.Array,
+    c: jax.Array,
+    B: jax.Array,
+    scale: jax.Array,
+    norm: str,
+    options: DescentOptions,
+    start: int | jax.Array,
+    steps: int | jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Newton steps ``start, ..., start + steps - 1`` of :func:`descend` (either may be traced)
+    from the unit ``y`` ``(6,)`` at continuation ``level`` ``()`` (0 at the first step); returns
+    the new ``y`` and level. Steps past the schedule's end leave both as they are, so that the
+    pieces of a split run compose into the whole run."""
 
-    def step(j: jax.Array, y: jax.Array) -> jax.Array:
-        i = start + j
-        return jnp.where(i < options.iterations, newton(i, y), y)
+    def step(j: jax.Array, state):
+        new = _newton(*state, c, B, scale, norm, options)
+        done = start + j >= options.iterations
+        return tuple(jnp.where(done, old, x) for old, x in zip(state, new, strict=True))
 
-    return jax.lax.fori_loop(0, steps, step, y0)
+    return jax.lax.fori_loop(0, steps, step, (y, jnp.asarray(level, y.dtype)))

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgws import starts
-from jaxgws.descent import DescentOptions, descend, exact_value
+from jaxgws.descent import DescentOptions, descend, descend_steps, exact_value
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
 from jaxgws.polish import multipliers, polish, polish_certified
 from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values, safe_norm
@@ -295,21 +295,26 @@ def _seed_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
 
 
 def _descent_batch(
-    grasp: Grasp, y: jax.Array, span: jax.Array, norm: str, soft: bool, options: SolverOptions
+    grasp: Grasp,
+    y: jax.Array,
+    level: jax.Array,
+    span: jax.Array,
+    norm: str,
+    soft: bool,
+    options: SolverOptions,
 ):
     """Descent steps ``span[0, 0]`` to ``span[0, 1] - 1`` (``span``: ``(b, 2)``, all rows equal)
-    of one start ``y`` ``(b, 6)`` per row (``grasp``: the start's grasp, one row per start): the
-    new ``y`` ``(b, 6)``."""
-    # One step range for the whole call: the width schedule stays a scalar per step (a per-row
-    # index would make it a per-row power).
+    of one start ``y`` ``(b, 6)`` at continuation ``level`` ``(b,)`` per row (``grasp``: the
+    start's grasp, one row per start): the new ``y`` and ``level``."""
+    # One step range for the whole call: the loop's trip count stays a scalar.
     start, stop = span[0, 0], span[0, 1]
 
-    def one(g: Grasp, y: jax.Array):
+    def one(g: Grasp, y: jax.Array, level: jax.Array):
         c, B = contact_matrices(g, soft=soft)
         scale = _precondition(lever_arms(g))
-        return descend(y, c, B, scale, norm, options.descent, start, stop - start)
+        return descend_steps(y, level, c, B, scale, norm, options.descent, start, stop - start)
 
-    return jax.vmap(one)(grasp, y)
+    return jax.vmap(one)(grasp, y, level)
 
 
 def _candidates_batch(
@@ -528,8 +533,8 @@ class _Stages:
         static = (norm, soft, options)
         self._seed = self._place("seed", SEED_BLOCK, lambda f, g: f(g, *static))
 
-        def descent(f, g, y, span):
-            return (f(g, y, span, *static),)
+        def descent(f, g, y, level, span):
+            return f(g, y, level, span, *static)
 
         self._descent = self._place("descent", DESCENT_BLOCK, descent)
         self._descent_small = self._place("descent", DESCENT_SMALL, descent, "descent_small")
@@ -597,6 +602,7 @@ class _Stages:
         have joined the path of a better-seeded start of their grasp.
         """
         y, kept = starts.copy(), np.ones(starts.shape[:2], bool)
+        level = np.zeros(starts.shape[:2], starts.dtype)
         total = size * starts.shape[1]
         big, small = self.block(total, DESCENT_BLOCK), self.block(total, DESCENT_SMALL)
         steps = self.options.descent.iterations
@@ -606,14 +612,16 @@ class _Stages:
             span = np.array([[start, stop]], np.int32)
 
             def gather(take, rows=rows, cols=cols, span=span):
-                r = rows[take]  # one gather per call, straight into the call's layout
+                r, s = rows[take], cols[take]  # one gather per call, into the call's layout
                 lanes = jax.tree_util.tree_map(lambda x: x[r], grasp)
-                return lanes, y[r, cols[take]], np.broadcast_to(span, (r.size, 2))
+                return lanes, y[r, s], level[r, s], np.broadcast_to(span, (r.size, 2))
 
             # A short piece (sampled batches leave few open grasps) runs in smaller chunks.
             few = 2 * rows.size < DESCENT_BLOCK * self.parts
             run, block = (self._descent_small, small) if few else (self._descent, big)
-            (y[rows, cols],) = _collect(_dispatch(run, rows.size, gather, block, self.parts))
+            y[rows, cols], level[rows, cols] = _collect(
+                _dispatch(run, rows.size, gather, block, self.parts)
+            )
             if stop < steps:
                 kept = merge_starts(y, kept, self.options.merge_distance)
         return np.where(kept[..., None], y, np.nan)
@@ -682,15 +690,15 @@ class _Stages:
         static = (self.norm, self.soft, self.options)
         shapes = jax.eval_shape(lambda g: _seed_batch(g, *static), one)
         seeds, starts = np.zeros(shapes[0].shape, dtype), np.zeros(shapes[3].shape, dtype)
-        u = np.eye(1, 6, dtype=dtype)
+        u, level = np.eye(1, 6, dtype=dtype), np.zeros(1, dtype)
         count = starts.shape[1]
         span = np.array([[0, 1]], np.int32)
         flags = (np.full(1, self.options.polish_thresholds[0], dtype), np.zeros(1, bool))
         found = np.full(starts.shape, 1.0 / 6**0.5, dtype)
         runs = (
             (self._seed, (), self.block(size, SEED_BLOCK)),
-            (self._descent, (u, span), self.block(size * count, DESCENT_BLOCK)),
-            (self._descent_small, (u, span), self.block(size * count, DESCENT_SMALL)),
+            (self._descent, (u, level, span), self.block(size * count, DESCENT_BLOCK)),
+            (self._descent_small, (u, level, span), self.block(size * count, DESCENT_SMALL)),
             (self._candidates, (seeds, found), self.block(size, REFINE_BLOCK)),
             (self._polish, (u, *flags), self.block(size, REFINE_BLOCK)),
             (self._value, (u,), self.block(size, SEED_BLOCK)),

@@ -127,7 +127,7 @@ def test_descent_pieces_compose_into_the_whole_run():
     """The staged solve runs the descent in pieces; they must give the whole run's direction."""
     from conftest import load_certified
 
-    from jaxgws.descent import DescentOptions, descend
+    from jaxgws.descent import DescentOptions, descend, descend_steps
     from jaxgws.grasp import make_grasp
     from jaxgws.quality import _precondition
     from jaxgws.support import contact_matrices, lever_arms
@@ -141,9 +141,11 @@ def test_descent_pieces_compose_into_the_whole_run():
     def run(g, pieces):
         c, B = contact_matrices(g)
         scale = _precondition(lever_arms(g))
-        y = y0
+        y, level = y0, 0.0
         for start, steps in pieces:
-            y = descend(y, c, B, scale, "linf", options, jnp.int32(start), jnp.int32(steps))
+            y, level = descend_steps(
+                y, level, c, B, scale, "linf", options, jnp.int32(start), jnp.int32(steps)
+            )
         return y, descend(y0, c, B, scale, "linf", options)
 
     # The last piece runs past the schedule's end: those steps must leave y as it is.

@@ -142,6 +142,31 @@ def test_l1_basin_regression(drill):
     assert q <= up * (1 + 1e-6)
 
 
+def test_barely_force_closure_grasps_reach_certified_q():
+    """Grasps with Q at 0.1-5% of their pool's median: a continuation tied to the step count once
+    left every start stalled at a kink, 3% to 190% above Q."""
+    d = np.load(pathlib.Path(__file__).parent / "data" / "barely_fc.npz")
+    groups: dict = {}
+    for j in range(len(d.files) // 8):
+        key = (
+            str(d[f"g{j:02d}_object"]),
+            str(d[f"g{j:02d}_norm"]),
+            float(d[f"g{j:02d}_torque_scale"]),
+        )
+        groups.setdefault(key, []).append(j)
+    for (_, norm, torque_scale), rows in groups.items():
+        take = np.resize(rows, 16)  # one padded size: the file's other tests compiled it
+        c, n, lower, upper = (
+            np.stack([d[f"g{j:02d}_{field}"] for j in take])
+            for field in ("contacts", "normals", "q_lower", "q_upper")
+        )
+        com = d[f"g{rows[0]:02d}_com"]
+        q = np.asarray(ferrari_canny(c, n, com, mu=0.3, norm=norm, torque_scale=torque_scale))
+        assert np.all(q >= lower * (1 - 1e-9))
+        rel = q / upper - 1
+        assert rel.max() <= 1e-5, f"{norm}, torque_scale {torque_scale}: {rel.max():.2e}"
+
+
 def test_batch_shapes_and_vmap_equal_loop(banana):
     c, n, com = banana["contacts"][:4], banana["normals"][:4], banana["com"]
     flat = np.asarray(ferrari_canny(c, n, com, mu=0.3))
