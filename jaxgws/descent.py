@@ -138,6 +138,10 @@ class DescentOptions(NamedTuple):
       max_step: largest step on the sphere (radians, in preconditioned coordinates).
       backtrack: continuation levels given back (down to 0) after a step in which no trial
         lowered the value; each accepted step advances one level.
+      coarse_steps: first Newton steps run in float32 when the inputs are float64. Their widths
+        are at least a quarter of the value, far above float32's rounding of the terms of ``h``
+        (about 1e-7 of a unit normal force) on all but the smallest Q, and on CPU they cost about
+        0.6 of a float64 step. The float64 steps after them resolve the kinks.
     """
 
     iterations: int = 40
@@ -147,6 +151,7 @@ class DescentOptions(NamedTuple):
     floor_end: float = 1.0
     max_step: float = 0.5
     backtrack: float = 2.0
+    coarse_steps: int = 10
 
 
 def _smoothed_from(cu: jax.Array, bu: jax.Array, width: jax.Array, norm: str) -> jax.Array:
@@ -311,24 +316,21 @@ def _newton(
     return jnp.where(better, trial[best], y), level
 
 
-def descend(
-    y0: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: str, options: DescentOptions
-) -> jax.Array:
-    """Run the whole continuation from the unit start ``y0`` ``(6,)``; returns the final unit ``y``.
+def _run(y, level, c, B, scale, norm, options, first, count):
+    """Newton steps ``first, ..., first + count - 1``; steps past the schedule's end change
+    nothing."""
 
-    ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``.
-    """
+    def step(j: jax.Array, state):
+        new = _newton(*state, c, B, scale, norm, options)
+        done = first + j >= options.iterations
+        return tuple(jnp.where(done, old, x) for old, x in zip(state, new, strict=True))
 
-    def step(i: jax.Array, state):
-        return _newton(*state, c, B, scale, norm, options)
-
-    level = jnp.zeros((), y0.dtype)
-    return jax.lax.fori_loop(0, options.iterations, step, (y0, level))[0]
+    return jax.lax.fori_loop(0, count, step, (y, level))
 
 
 def descend_steps(
     y: jax.Array,
-    level: jax.Array,
+    level: jax.Array | float,
     c: jax.Array,
     B: jax.Array,
     scale: jax.Array,
@@ -339,12 +341,40 @@ def descend_steps(
 ) -> tuple[jax.Array, jax.Array]:
     """Newton steps ``start, ..., start + steps - 1`` of :func:`descend` (either may be traced)
     from the unit ``y`` ``(6,)`` at continuation ``level`` ``()`` (0 at the first step); returns
-    the new ``y`` and level. Steps past the schedule's end leave both as they are, so that the
-    pieces of a split run compose into the whole run."""
+    the new ``y`` and level. Steps past the schedule's end leave both as they are.
 
-    def step(j: jax.Array, state):
-        new = _newton(*state, c, B, scale, norm, options)
-        done = start + j >= options.iterations
-        return tuple(jnp.where(done, old, x) for old, x in zip(state, new, strict=True))
+    With float64 inputs, a piece that starts before ``options.coarse_steps`` runs in float32
+    (the casts of ``y`` and the level are exact both ways). Pieces compose into the whole run
+    when one of them ends at ``coarse_steps``, as the staged solver's do.
+    """
+    level = jnp.asarray(level, y.dtype)
+    coarse = min(options.coarse_steps, options.iterations) if y.dtype == jnp.float64 else 0
 
-    return jax.lax.fori_loop(0, steps, step, (y, jnp.asarray(level, y.dtype)))
+    def run(dtype):
+        def steps_in(state):
+            cast = (x.astype(dtype) for x in (*state, c, B, scale))
+            return tuple(x.astype(y.dtype) for x in _run(*cast, norm, options, start, steps))
+
+        return steps_in
+
+    if coarse <= 0:
+        return _run(y, level, c, B, scale, norm, options, start, steps)
+    if isinstance(start, int):
+        return run(jnp.float32 if start < coarse else y.dtype)((y, level))
+    # One loop per branch: a float32 loop left idle beside the float64 one (or the reverse)
+    # slowed every piece by about 17% (4,096 drill grasps), its operands copied in and out.
+    return jax.lax.cond(start < coarse, run(jnp.float32), run(y.dtype), (y, level))
+
+
+def descend(
+    y0: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: str, options: DescentOptions
+) -> jax.Array:
+    """Run the whole continuation from the unit start ``y0`` ``(6,)``; returns the final unit ``y``.
+
+    ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``.
+    """
+    coarse = min(max(options.coarse_steps, 0), options.iterations)
+    y, level = descend_steps(y0, 0.0, c, B, scale, norm, options, 0, coarse)
+    return descend_steps(y, level, c, B, scale, norm, options, coarse, options.iterations - coarse)[
+        0
+    ]

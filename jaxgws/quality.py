@@ -606,7 +606,10 @@ class _Stages:
         total = size * starts.shape[1]
         big, small = self.block(total, DESCENT_BLOCK), self.block(total, DESCENT_SMALL)
         steps = self.options.descent.iterations
-        ends = sorted({min(max(k, 1), steps) for k in self.options.merge_at} | {steps})
+        merges = {min(max(k, 1), steps) for k in self.options.merge_at} - {steps}
+        # A piece ends where the float32 steps do, so that the pieces compose into descend's run.
+        coarse = min(max(self.options.descent.coarse_steps, 0), steps)
+        ends = sorted(merges | {coarse, steps} - {0})
         for start, stop in zip([0, *ends[:-1]], ends, strict=True):
             rows, cols = np.nonzero(kept)
             span = np.array([[start, stop]], np.int32)
@@ -622,7 +625,7 @@ class _Stages:
             y[rows, cols], level[rows, cols] = _collect(
                 _dispatch(run, rows.size, gather, block, self.parts)
             )
-            if stop < steps:
+            if stop in merges:
                 kept = merge_starts(y, kept, self.options.merge_distance)
         return np.where(kept[..., None], y, np.nan)
 

@@ -153,3 +153,8 @@ def test_descent_pieces_compose_into_the_whole_run():
     np.testing.assert_allclose(np.asarray(split), np.asarray(whole), atol=1e-12)
     short, _ = jax.jit(jax.vmap(lambda g: run(g, [(0, 10)])))(grasp)
     assert np.max(np.abs(np.asarray(short) - np.asarray(whole))) > 1e-6  # the pieces matter
+    # The coarse steps run in float32: their y is a float32 vector, the later steps' is not.
+    short = np.asarray(short)
+    np.testing.assert_array_equal(short.astype(np.float32).astype(np.float64), short)
+    assert np.any(np.asarray(whole).astype(np.float32).astype(np.float64) != np.asarray(whole))
+    assert options.coarse_steps == 10

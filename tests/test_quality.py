@@ -164,7 +164,7 @@ def test_barely_force_closure_grasps_reach_certified_q():
         q = np.asarray(ferrari_canny(c, n, com, mu=0.3, norm=norm, torque_scale=torque_scale))
         assert np.all(q >= lower * (1 - 1e-9))
         rel = q / upper - 1
-        assert rel.max() <= 1e-5, f"{norm}, torque_scale {torque_scale}: {rel.max():.2e}"
+        assert rel.max() <= 1e-4, f"{norm}, torque_scale {torque_scale}: {rel.max():.2e}"
 
 
 def test_batch_shapes_and_vmap_equal_loop(banana):

@@ -27,12 +27,20 @@ def test_options_do_not_change_results():
     np.testing.assert_allclose(tuned[2], value, rtol=1e-12)
     rows = np.repeat(np.arange(8), starts.shape[1])
     lanes = jax.tree_util.tree_map(lambda x: x[rows], grasp)
-    # 20 of the 40 steps: a start that keeps backing off at a kink later on amplifies the
-    # rounding differences of the two compilations (6e-4 in y after 40 steps, 9e-12 after 20).
-    span = np.tile(np.array([[0, 20]], np.int32), (rows.size, 1))
     y0, level = np.asarray(starts).reshape(-1, 6), np.zeros(rows.size)
+    # The float32 coarse steps: 3 of them, 9e-7 apart; chaotic descents then amplify float32's
+    # rounding differences (1e-4 after 10 steps).
+    span = np.tile(np.array([[0, 3]], np.int32), (rows.size, 1))
     y, _ = _program("descent", "")(lanes, y0, level, span, "linf", False, options)
     tuned_y, _ = _program("descent", "cpu")(lanes, y0, level, span, "linf", False, options)
+    np.testing.assert_allclose(np.asarray(tuned_y), np.asarray(y), atol=1e-5)
+    # The float64 steps, all from the start: 20 of the 40, since a start that keeps backing off
+    # at a kink later on amplifies the rounding differences too (6e-4 after 40 steps, 9e-12
+    # after 20).
+    fine = options._replace(descent=options.descent._replace(coarse_steps=0))
+    span = np.tile(np.array([[0, 20]], np.int32), (rows.size, 1))
+    y, _ = _program("descent", "")(lanes, y0, level, span, "linf", False, fine)
+    tuned_y, _ = _program("descent", "cpu")(lanes, y0, level, span, "linf", False, fine)
     np.testing.assert_allclose(np.asarray(tuned_y), np.asarray(y), atol=1e-9)
     y = np.asarray(y).reshape(starts.shape)
     polish_from, _ = _program("candidates", "")(grasp, seeds, y, "linf", False, options)
