@@ -143,8 +143,8 @@ def test_l1_basin_regression(drill):
 
 
 def test_barely_force_closure_grasps_reach_certified_q():
-    """Grasps with Q at 0.1-5% of their pool's median: a continuation tied to the step count once
-    left every start stalled at a kink, 3% to 190% above Q."""
+    """Grasps with Q at 0.04-3.5% of their pool's median: a continuation tied to the step count
+    once left every start stalled at a kink, 3% to 194% above Q."""
     d = np.load(pathlib.Path(__file__).parent / "data" / "barely_fc.npz")
     groups: dict = {}
     for j in range(len(d.files) // 8):
