@@ -9,7 +9,7 @@ minimises a smooth upper bound of it,
 (L1: ``delta logsumexp``), with the width ``delta`` following the current value and shrinking
 geometrically (continuation), so that each Newton step sees a function smooth on the scale of the step.
 
-Two details matter on real grasps:
+Three details matter on real grasps:
 
 * Preconditioning: torques are about 0.05 of forces on YCB objects (lam = 1), so the descent works in
   ``y`` with ``u = s * y``, ``s = (1, 1, 1, 1/l, 1/l, 1/l)``, ``l`` the rms lever arm.
@@ -21,12 +21,13 @@ Two details matter on real grasps:
   eigenvalues grow like ``1 / delta``; the added ``floor * h`` keeps flat directions to a step of the
   right size as ``delta -> 0``. Measured on 2,048 YCB grasps, floor 3 found the best basin more often
   than the saddle-free step with an eigenvalue floor, at about half the cost.
-* The continuation advances one level per accepted step and gives ``backtrack`` levels back after a
-  step that lowers nothing. On grasps barely in force closure the value falls by orders of magnitude
-  in a few steps and the width with it: a schedule tied to the step count left every start stalled
-  at a kink far from the minimiser, its Newton step hundreds of times longer than the distance to
-  the minimiser and every line-search trial higher. On the dev pools (512 force-closure grasps per
-  object and case) that stall put 19 of 4,572 results more than 1% above Q; backing off leaves 2.
+* The continuation advances one level per step and gives ``backtrack`` levels back after a step
+  whose line-search trials all lie clearly above the value. On grasps barely in force closure the
+  value falls by orders of magnitude in a few steps and the width with it: a schedule tied to the
+  step count left every start stalled at a kink far from the minimiser, its Newton step hundreds
+  of times longer than the distance to the minimiser and every line-search trial higher. On the
+  dev pools (512 force-closure grasps per object and case) that stall put 19 of 4,572 results
+  more than 1% above Q; backing off leaves 2.
 """
 
 from __future__ import annotations
@@ -131,13 +132,13 @@ class DescentOptions(NamedTuple):
       iterations: Newton steps per start.
       width_start: smoothing width at continuation level 0, relative to the current value.
       width_end: the same at level ``iterations - 1``, which a start reaches at its last step if
-        every step found a lower value; the width moves geometrically between the two.
+        no step stalled; the width moves geometrically between the two.
       floor: curvature added in every tangent direction, relative to the current value, at
         level 0; it moves geometrically to ``floor_end`` with the level.
       floor_end: the same at level ``iterations - 1``.
       max_step: largest step on the sphere (radians, in preconditioned coordinates).
-      backtrack: continuation levels given back (down to 0) after a step in which no trial
-        lowered the value; each accepted step advances one level.
+      backtrack: continuation levels given back (down to 0) after a stalled step, one whose
+        line-search trials all lie clearly above the value; every other step advances one level.
       coarse_steps: first Newton steps run in float32 when the inputs are float64. Their widths
         are at least a quarter of the value, far above float32's rounding of the terms of ``h``
         (about 1e-7 of a unit normal force) on all but the smallest Q, and on CPU they cost about
@@ -374,7 +375,6 @@ def descend(
     ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``.
     """
     coarse = min(max(options.coarse_steps, 0), options.iterations)
+    rest = options.iterations - coarse
     y, level = descend_steps(y0, 0.0, c, B, scale, norm, options, 0, coarse)
-    return descend_steps(y, level, c, B, scale, norm, options, coarse, options.iterations - coarse)[
-        0
-    ]
+    return descend_steps(y, level, c, B, scale, norm, options, coarse, rest)[0]
