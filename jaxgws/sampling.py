@@ -125,18 +125,45 @@ def _cone_directions(axis: np.ndarray, half_angle: float, rng: np.random.Generat
     return cos_t[:, None] * axis + sin_t[:, None] * tilt
 
 
-_GROUP = 8  # faces per leaf of the two-level sphere hierarchy used by the NumPy ray caster
-_groups_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_LEAF = 8  # faces per leaf box of the NumPy ray caster's tree
+_FANOUT = 8  # child boxes per inner box
+_RAY_CHUNK = 4096  # rays traversed together: bounds the (ray, box) pair arrays
+_trees: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _face_groups(mesh: ObjectMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Faces in spatially coherent groups: ``(K, G)`` indices, ``(K, 3)`` centres, ``(K,)`` radii^2.
+class _BoxTree(NamedTuple):
+    """Axis-aligned box tree over a mesh's faces, for the NumPy ray caster.
 
-    Faces are ordered along a Morton (Z-order) curve of their centroids and cut into runs of
-    ``_GROUP``; each run gets a bounding sphere. Built once per mesh and cached.
+    Faces are ordered along a Morton (Z-order) curve of their centroids and cut into leaves of
+    ``_LEAF`` faces; every ``_FANOUT`` consecutive boxes of a level get one parent box. Children
+    are stored with their parent (level ``l`` row ``j`` holds the children of box ``j`` of level
+    ``l - 1``; level 0 holds the root's), so a traversal gathers contiguous blocks. Missing
+    children and faces are NaN: every comparison with them is false, so nothing hits them.
+
+    Attributes:
+      lo, hi: per level, root first, ``(N_l, 3, _FANOUT)`` corners of the child boxes (axis
+        before child: a slab test reads contiguous rows); box ``(j, :, c)`` of level ``l`` is row
+        ``j * _FANOUT + c`` of level ``l + 1``, or leaf ``j * _FANOUT + c`` after the last level.
+      tri: ``(leaves, 9, _LEAF)`` each face as vertex ``a`` and edges ``b - a``, ``c - a``.
+      face: ``(leaves, _LEAF)`` face index of each leaf slot (-1 where there is none).
     """
-    if mesh in _groups_cache:
-        return _groups_cache[mesh]
+
+    lo: tuple[np.ndarray, ...]
+    hi: tuple[np.ndarray, ...]
+    tri: np.ndarray
+    face: np.ndarray
+
+
+def _blocks(x: np.ndarray, size: int) -> np.ndarray:
+    """``(N, ...)`` rows as ``(ceil(N / size), size, ...)`` blocks, the last one padded with NaN."""
+    fill = np.full(((-len(x)) % size, *x.shape[1:]), np.nan)
+    return np.concatenate([x, fill]).reshape(-1, size, *x.shape[1:])
+
+
+def _box_tree(mesh: ObjectMesh) -> _BoxTree:
+    """The mesh's :class:`_BoxTree`, built once per mesh and cached."""
+    if mesh in _trees:
+        return _trees[mesh]
     tri = mesh.triangles
     cen = tri.mean(axis=1)
     lo, hi = cen.min(axis=0), cen.max(axis=0)
@@ -146,56 +173,125 @@ def _face_groups(mesh: ObjectMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         for k in range(3):
             code |= ((cells[:, k] >> bit) & 1) << (3 * bit + k)
     order = np.argsort(code, kind="stable")
-    pad = (-len(order)) % _GROUP
-    groups = np.concatenate([order, np.repeat(order[-1:], pad)]).reshape(-1, _GROUP)
-    pts = tri[groups].reshape(len(groups), -1, 3)
-    centre = 0.5 * (pts.min(axis=1) + pts.max(axis=1))
-    radius2 = np.max(np.sum((pts - centre[:, None]) ** 2, axis=-1), axis=1)
-    result = (groups, centre, radius2 * (1 + 1e-9) + 1e-300)
-    _groups_cache[mesh] = result
-    return result
+    t = tri[order]
+    slots = _blocks(np.concatenate([t[:, 0], t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]], 1), _LEAF)
+    slots = np.ascontiguousarray(slots.transpose(0, 2, 1))
+    face = np.concatenate([order, np.full((-len(order)) % _LEAF, -1)]).reshape(-1, _LEAF)
+    # Boxes grow by a hair so that rounding never loses a hit on a face lying in a box's side.
+    pad = 1e-9 * float(np.max(np.ptp(mesh.vertices, axis=0))) + 1e-300
+    corners = _blocks(t, _LEAF).reshape(len(face), -1, 3)  # NaN-padded: use nanmin/nanmax
+    lo, hi = np.nanmin(corners, axis=1) - pad, np.nanmax(corners, axis=1) + pad
+    los, his = [], []
+    while True:
+        lo, hi = _blocks(lo, _FANOUT), _blocks(hi, _FANOUT)
+        los.append(np.ascontiguousarray(lo.transpose(0, 2, 1)))
+        his.append(np.ascontiguousarray(hi.transpose(0, 2, 1)))
+        if len(lo) == 1:
+            break
+        lo, hi = np.nanmin(lo, axis=1), np.nanmax(hi, axis=1)  # a block has >= 1 real box
+    tree = _BoxTree(tuple(reversed(los)), tuple(reversed(his)), slots, face)
+    _trees[mesh] = tree
+    return tree
+
+
+def _slab(lo, hi, o, inv, min_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where each ray ``o + t d`` (``inv = 1 / d``) enters its boxes, and whether it meets them.
+
+    Args:
+      lo, hi: ``(P, 3, C)`` corners of ``C`` boxes per ray; o, inv: ``(P, 3, 1)``.
+
+    Returns:
+      ``(near, hit)``, ``(P, C)`` each: the entry ``t`` (at least ``min_distance``) and whether
+      the ray is inside the box for some ``t >= min_distance`` (false for NaN boxes).
+    """
+    t1 = (lo - o) * inv
+    t2 = (hi - o) * inv
+    enter, leave = np.minimum(t1, t2), np.maximum(t1, t2)
+    near = np.maximum(np.maximum(enter[:, 0], enter[:, 1]), np.maximum(enter[:, 2], min_distance))
+    return near, np.minimum(np.minimum(leave[:, 0], leave[:, 1]), leave[:, 2]) >= near
+
+
+def _cross_dot(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``(a x b) . c`` over axis 1 (size 3), broadcasting the others."""
+    return (
+        (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) * c[:, 0]
+        + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) * c[:, 1]
+        + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) * c[:, 2]
+    )
+
+
+def _leaf_hits(tree: _BoxTree, o, d, leaf, min_distance: float):
+    """Moller-Trumbore on the faces of each (ray, leaf) pair: nearest ``t`` and slot, ``(P,)``.
+
+    Args:
+      o, d: ``(P, 3)`` the pair's ray; leaf: ``(P,)``. Pairs without a hit get ``t = inf``.
+    """
+    t = tree.tri[leaf]  # (P, 9, _LEAF)
+    a, e1, e2 = t[:, 0:3], t[:, 3:6], t[:, 6:9]
+    dd, tv = d[:, :, None], o[:, :, None] - a
+    det = _cross_dot(dd, e2, e1)
+    ok = np.abs(det) > 1e-300  # false for NaN (missing) faces
+    inv_det = 1.0 / np.where(ok, det, 1.0)
+    u = _cross_dot(dd, e2, tv) * inv_det
+    v = _cross_dot(tv, e1, dd) * inv_det
+    tt = _cross_dot(tv, e1, e2) * inv_det
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (tt > min_distance)
+    tt = np.where(hit, tt, np.inf)
+    k = np.argmin(tt, axis=1)
+    return np.take_along_axis(tt, k[:, None], 1)[:, 0], leaf * _LEAF + k
+
+
+def _leaves_crossed(tree: _BoxTree, o, d, min_distance: float):
+    """Every (ray, leaf) pair whose box the ray enters, ``(ray, leaf, entry t)``, ``(P,)`` each."""
+    inv = 1.0 / np.where(np.abs(d) > 1e-300, d, 1e-300)
+    ray = np.arange(len(o))
+    box = np.zeros(len(o), dtype=np.int64)
+    for lo, hi in zip(tree.lo, tree.hi, strict=True):
+        near, hit = _slab(lo[box], hi[box], o[ray][..., None], inv[ray][..., None], min_distance)
+        pair, child = np.nonzero(hit)
+        ray, box, near = ray[pair], box[pair] * _FANOUT + child, near[pair, child]
+    return ray, box, near
 
 
 def _hits_numpy(mesh: ObjectMesh, origins: np.ndarray, directions: np.ndarray, min_distance: float):
     """Nearest hit (distance, face) per ray; pure NumPy, no optional dependency.
 
-    Rays are first culled against the bounding spheres of groups of nearby faces (one matrix
-    product for all pairs); the exact Moller-Trumbore test runs only on faces of the groups a
-    ray passes through, a few hundred instead of all of them.
+    All rays of a chunk descend the box tree together, one level at a time, keeping the
+    (ray, box) pairs whose slab test passes. Each ray's leaves are then tested nearest box first,
+    in rounds of 1, 2, 4, ... leaves per ray, and a ray stops once its nearest hit comes before
+    its next leaf's box: the exact Moller-Trumbore test runs on the faces of the first few leaves
+    a ray enters, not on all that it passes through.
     """
-    groups, centre, radius2 = _face_groups(mesh)
-    tri = mesh.triangles
-    c2 = np.sum(centre**2, axis=1)
+    tree = _box_tree(mesh)
     dist = np.full(len(origins), np.inf)
-    face = np.full(len(origins), -1, dtype=np.int64)
-    chunk = max(1, 2_000_000 // len(groups))
-    for s in range(0, len(origins), chunk):
-        o, d = origins[s : s + chunk], directions[s : s + chunk]
-        along = centre @ d.T - np.sum(o * d, axis=1)  # (K, r): group centre's coordinate on ray
-        sq = c2[:, None] - 2.0 * (centre @ o.T) + np.sum(o * o, axis=1)  # |centre - o|^2
-        near = (sq - along**2 <= radius2[:, None]) & (along > -np.sqrt(radius2)[:, None])
-        gi, ri = np.nonzero(near)
-        fi = groups[gi].ravel()
-        ri = np.repeat(ri, groups.shape[1])
-        a = tri[fi, 0]
-        e1 = tri[fi, 1] - a
-        e2 = tri[fi, 2] - a
-        dd = d[ri]
-        p = np.cross(dd, e2)
-        det = np.sum(p * e1, axis=1)
-        ok = np.abs(det) > 1e-300
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        tv = o[ri] - a
-        u = np.sum(tv * p, axis=1) * inv
-        q = np.cross(tv, e1)
-        v = np.sum(q * dd, axis=1) * inv
-        t = np.sum(q * e2, axis=1) * inv
-        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > min_distance)
-        fi, ri, t = fi[hit], ri[hit] + s, t[hit]
-        order = np.lexsort((t, ri))  # by ray, nearest first
-        first = order[np.unique(ri[order], return_index=True)[1]]
-        dist[ri[first]] = t[first]
-        face[ri[first]] = fi[first]
+    slot = np.full(len(origins), -1, dtype=np.int64)
+    for s in range(0, len(origins), _RAY_CHUNK):
+        o, d = origins[s : s + _RAY_CHUNK], directions[s : s + _RAY_CHUNK]
+        ray, leaf, near = _leaves_crossed(tree, o, d, min_distance)
+        order = np.lexsort((near, ray))  # each ray's leaves, nearest entry first
+        ray, leaf, near = ray[order], leaf[order], near[order]
+        rank = np.arange(len(ray)) - np.searchsorted(ray, ray)
+        best = dist[s : s + len(o)]  # views: filled in place
+        found = slot[s : s + len(o)]
+        start, width = 0, 1
+        while True:
+            now = np.nonzero((rank >= start) & (rank < start + width) & (near < best[ray]))[0]
+            if len(now) == 0:
+                break
+            r = ray[now]
+            t, sl = _leaf_hits(tree, o[r], d[r], leaf[now], min_distance)
+            # Pairs are sorted by ray: the nearest hit of each ray's run of pairs this round.
+            head = np.r_[True, r[1:] != r[:-1]]
+            run = np.cumsum(head) - 1
+            tmin = np.minimum.reduceat(t, np.flatnonzero(head))
+            win = np.flatnonzero(t == tmin[run])
+            win = win[np.unique(run[win], return_index=True)[1]]
+            rows = r[win]
+            closer = t[win] < best[rows]
+            best[rows[closer]] = t[win][closer]
+            found[rows[closer]] = sl[win][closer]
+            start, width = start + width, 2 * width
+    face = np.where(slot >= 0, tree.face.ravel()[np.maximum(slot, 0)], -1)
     return dist, face
 
 
@@ -231,9 +327,10 @@ def cast_rays(
     Args:
       origins, directions: ``(k, 3)``; directions must be unit.
       engine: ``"trimesh"`` (its ray intersector: embree when installed, else rtree), ``"numpy"``
-        (sphere-culled, no optional dependency) or ``"auto"``: trimesh when embree is
-        installed, else numpy, which is ~20x faster than trimesh's rtree path on YCB meshes
-        (rtree queries with the ray's bounding box return hundreds of faces per ray).
+        (a box tree traversed by all rays at once, no optional dependency) or ``"auto"``:
+        trimesh when embree is installed, else numpy, which is much faster than trimesh's rtree
+        path on YCB meshes (rtree queries with the ray's bounding box return hundreds of faces
+        per ray).
 
     Returns:
       ``(points (k, 3), faces (k,), hit (k,) bool)``; rays that hit nothing have ``faces = -1``

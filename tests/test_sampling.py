@@ -138,3 +138,40 @@ def test_antipodal_finds_force_closure_far_more_often(banana):
     # Measured: uniform ~0.02, antipodal ~0.2.
     assert rates["antipodal"] > 0.1
     assert rates["antipodal"] > 4 * rates["uniform"]
+
+
+def test_numpy_ray_caster_matches_trimesh_on_sampler_rays(banana):
+    """The box-tree caster finds trimesh's nearest hit: the sampler's grasps are the same ones."""
+    a = sample_grasps(banana, 4, 60, method="antipodal", seed=4, engine="numpy")
+    b = sample_grasps(banana, 4, 60, method="antipodal", seed=4, engine="trimesh")
+    np.testing.assert_array_equal(a.faces, b.faces)
+    np.testing.assert_allclose(a.contacts, b.contacts, atol=1e-12)
+    np.testing.assert_array_equal(a.normals, b.normals)
+    # Extra contacts are first hits from outside: the chord's side of the surface faces them.
+    axis = a.contacts[:, 1] - a.contacts[:, 0]
+    mid = 0.5 * (a.contacts[:, :1] + a.contacts[:, 1:2])
+    radial = a.contacts[:, 2:] - mid
+    radial -= (
+        np.sum(radial * axis[:, None], -1, keepdims=True)
+        * axis[:, None]
+        / np.sum(axis * axis, -1)[:, None, None]
+    )
+    assert np.mean(np.sum(radial * a.normals[:, 2:], -1) < 0) > 0.9  # inward normals face in
+
+
+def test_numpy_ray_caster_axis_rays_and_misses():
+    """Rays along the axes (zero direction components) on a box: exact exit distances."""
+    box = load_mesh(trimesh.creation.box(extents=(1.0, 2.0, 4.0)))
+    d = np.concatenate([np.eye(3), -np.eye(3)])
+    o = np.tile([0.1, -0.2, 0.3], (6, 1))
+    p, faces, hit = cast_rays(box, o, d, engine="numpy")
+    assert hit.all()
+    half = np.array([0.5, 1.0, 2.0])
+    np.testing.assert_allclose(p[np.arange(6), np.tile(np.arange(3), 2)], np.r_[half, -half])
+    np.testing.assert_allclose(np.abs(np.sum(box.face_normals[faces] * d, 1)), 1.0)
+    # From outside, pointing away: nothing; past min_distance: the far side only.
+    _, faces, hit = cast_rays(box, np.tile([0.0, 0.0, 3.0], (1, 1)), [[0.0, 0.0, 1.0]])
+    assert not hit.any() and faces[0] == -1
+    p, _, hit = cast_rays(box, [[0.0, 0.0, 3.0]], [[0.0, 0.0, -1.0]], min_distance=1.5)
+    assert hit.all()
+    np.testing.assert_allclose(p[0], [0.0, 0.0, -2.0])
