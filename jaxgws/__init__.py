@@ -6,6 +6,7 @@ The main entry points::
     res = jaxgws.quality(contacts, normals, com, mu=0.3)           # .q, .direction, .force_closure
     mesh = jaxgws.load_mesh("011_banana")                          # bundled YCB object
     grasps = jaxgws.sample_grasps(mesh, 3, 1000, method="antipodal")
+    jaxgws.score_dataset(["a.npz", "more/"], "out/", engine="ray")  # many files -> Parquet
 
 Submodules: ``reference`` (CPU certified Q and the Qhull-m baseline), ``cbf`` (the seed paper's
 continuous boundary formulation, for reproduction), ``conic`` (batched SOCP solver), ``synthesis``
@@ -16,6 +17,7 @@ options the solver's programs use, for a caller's own ``jax.jit`` around it.
 
 import importlib
 
+from jaxgws.dataset import score_dataset
 from jaxgws.grasp import Grasp, make_grasp
 from jaxgws.mesh import ObjectMesh, bundled_objects, load_mesh
 from jaxgws.quality import QualityResult, SolverOptions, ferrari_canny, quality
@@ -47,6 +49,7 @@ __all__ = [
     "quality",
     "resist",
     "sample_grasps",
+    "score_dataset",
     "support_value",
     *_LAZY,
 ]

@@ -291,7 +291,12 @@ def _progress(args: argparse.Namespace, total: int, initial: int, unit: str):
 
 
 def _configure_score(p: argparse.ArgumentParser) -> None:
-    p.add_argument("grasps", help="grasp file: .npz, .npy or .csv (see `jaxgws --help`)")
+    p.add_argument(
+        "grasps",
+        nargs="+",
+        help="grasp file: .npz, .npy, .csv or .parquet (see `jaxgws --help`); several files, "
+        "folders or glob patterns score a dataset into a Parquet folder (jaxgws/dataset.py)",
+    )
     where = p.add_mutually_exclusive_group()
     where.add_argument("--mesh", help="bundled object id or mesh file; gives the centre of mass")
     where.add_argument("--com", nargs=3, type=float, metavar=("X", "Y", "Z"), help="centre of mass")
@@ -317,10 +322,27 @@ def _configure_score(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timings-json", help="write the load/compile/compute/write seconds here")
     _add_cpu_devices(p)
     p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)
+    _add_dataset_options(p)
+
+
+def _add_dataset_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--engine",
+        choices=("local", "ray"),
+        default=None,
+        help="dataset runs: this process (local, the default) or Ray (pip install 'jaxgws[ray]')",
+    )
+    p.add_argument("--address", help="Ray cluster to join (default: start one on this machine)")
+    p.add_argument("--workers", type=int, help="Ray actors (default: one per GPU, else per core)")
 
 
 @command("score", "score grasps from a file (Ferrari-Canny Q and force closure)", _configure_score)
 def run_score(args: argparse.Namespace) -> int:
+    from jaxgws import dataset
+
+    if dataset.is_dataset_run(args):
+        return dataset.run_cli(args)
+    args.grasps = args.grasps[0]
     _setup_devices(args)
     t0 = time.perf_counter()
     out_ext = check_suffix(args.output, RESULT_SUFFIXES, "the output")

@@ -9,6 +9,8 @@ Grasp files (``k`` grasps of ``n`` contacts, normals pointing INTO the object):
 - ``.csv``: a header row, then one grasp per row. Columns ``p{i}x,p{i}y,p{i}z,n{i}x,n{i}y,n{i}z``
   for contact ``i = 0 .. n-1`` (any order) and optionally ``mu``. Blank lines and lines starting
   with ``#`` are skipped.
+- ``.parquet`` (needs pyarrow): one grasp per row, the CSV's columns as float columns, optional
+  ``mu`` column; a centre of mass for the whole file in the schema metadata key ``com`` (JSON).
 
 Result files hold ``q`` and ``force_closure`` per grasp (``.npz``, ``.csv``, or ``.parquet`` with
 pyarrow). Every problem raises :class:`GraspFileError` with one line naming the file, and the line
@@ -29,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-GRASP_SUFFIXES = (".npz", ".npy", ".csv")
+GRASP_SUFFIXES = (".npz", ".npy", ".csv", ".parquet")
 RESULT_SUFFIXES = (".npz", ".csv", ".parquet")
 
 
@@ -192,6 +194,34 @@ def _read_csv(path: str) -> GraspFile:
     )
 
 
+def _read_parquet(path: str) -> GraspFile:
+    if not have_pyarrow():
+        raise GraspFileError(f"{path}: reading .parquet needs pyarrow (pip install pyarrow)")
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path)
+    except Exception as err:  # pyarrow raises several types for damaged files
+        raise GraspFileError(f"{path}: cannot read as .parquet ({err})") from err
+    names = list(table.column_names)
+    n, index, mu_col = _csv_layout(path, names, 1)
+    try:
+        cols = np.stack([table.column(j).to_numpy() for j in range(len(names))], axis=1)
+    except Exception as err:
+        raise GraspFileError(f"{path}: columns must be numbers without nulls ({err})") from err
+    cols = _float_array(path, "columns", cols)
+    grasp = cols[:, index]  # (k, n, 2, 3)
+    meta = table.schema.metadata or {}
+    com = None
+    if b"com" in meta:
+        try:
+            com = _float_array(path, "com", json.loads(meta[b"com"]))
+        except ValueError as err:
+            raise GraspFileError(f"{path}: metadata 'com' is not a JSON list of 3 numbers") from err
+    mu = cols[:, mu_col] if mu_col is not None else None
+    return GraspFile(path, grasp[:, :, 0], grasp[:, :, 1], com, mu, None)
+
+
 def _is_float(text: str) -> bool:
     try:
         float(text)
@@ -243,13 +273,66 @@ def read_grasps(path: str) -> GraspFile:
     ext = check_suffix(path, GRASP_SUFFIXES, "a grasp file")
     if not os.path.isfile(path):
         raise GraspFileError(f"{path}: no such file")
-    reader = {".npz": _read_npz, ".npy": _read_npy, ".csv": _read_csv}[ext]
-    return _validate(reader(path))
+    reader = {".npz": _read_npz, ".npy": _read_npy, ".csv": _read_csv, ".parquet": _read_parquet}
+    return _validate(reader[ext](path))
+
+
+@dataclass(frozen=True)
+class GraspFileInfo:
+    """What a grasp file holds, read from its headers: ``rows`` grasps, a centre of mass or not."""
+
+    path: str
+    rows: int
+    has_com: bool
+
+
+def grasp_file_info(path: str) -> GraspFileInfo:
+    """Count the grasps of a file without reading them where the format allows (.npz, .npy,
+    .parquet: headers only; .csv is read whole). Raises :class:`GraspFileError`."""
+    ext = check_suffix(path, GRASP_SUFFIXES, "a grasp file")
+    if not os.path.isfile(path):
+        raise GraspFileError(f"{path}: no such file")
+    try:
+        if ext == ".npz":
+            if not zipfile.is_zipfile(path):
+                raise GraspFileError(f"{path}: not an .npz file (a zip archive of .npy arrays)")
+            with zipfile.ZipFile(path) as z:
+                names = set(z.namelist())
+                if "contacts.npy" not in names:
+                    raise GraspFileError(f"{path}: missing array contacts")
+                with z.open("contacts.npy") as fh:
+                    version = np.lib.format.read_magic(fh)
+                    read = (
+                        np.lib.format.read_array_header_1_0
+                        if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0
+                    )
+                    shape = read(fh)[0]
+            return GraspFileInfo(path, int(shape[0]) if shape else 0, "com.npy" in names)
+        if ext == ".npy":
+            return GraspFileInfo(path, int(np.load(path, mmap_mode="r").shape[0]), False)
+        if ext == ".parquet":
+            if not have_pyarrow():
+                raise GraspFileError(f"{path}: reading .parquet needs pyarrow")
+            import pyarrow.parquet as pq
+
+            f = pq.ParquetFile(path)
+            meta = f.schema_arrow.metadata or {}
+            return GraspFileInfo(path, int(f.metadata.num_rows), b"com" in meta)
+    except GraspFileError:
+        raise
+    except Exception as err:  # damaged headers: numpy, zipfile and pyarrow raise many types
+        raise GraspFileError(f"{path}: cannot read as {ext} ({err})") from err
+    g = read_grasps(path)
+    return GraspFileInfo(path, len(g.contacts), g.com is not None)
 
 
 def write_grasps(path: str, contacts, normals, com, mu: float, **extra: Any) -> None:
-    """Write grasps as .npz (``contacts``, ``normals``, ``com``, ``mu``, extras) or .csv."""
-    ext = check_suffix(path, (".npz", ".csv"), "a grasp output")
+    """Write grasps as .npz (``contacts``, ``normals``, ``com``, ``mu``, extras), .csv or .parquet.
+
+    .csv keeps the points and normals only; .parquet adds ``mu`` and ``com`` (one for the file).
+    """
+    ext = check_suffix(path, (".npz", ".csv", ".parquet"), "a grasp output")
     if ext == ".npz":
         atomic_write(
             path,
@@ -259,6 +342,15 @@ def write_grasps(path: str, contacts, normals, com, mu: float, **extra: Any) -> 
     k, n, _ = contacts.shape
     header = [f"{c}{i}{a}" for i in range(n) for c in "pn" for a in "xyz"]
     table = np.concatenate([contacts, normals], axis=-1).reshape(k, 6 * n)
+    if ext == ".parquet":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        cols = {name: table[:, j] for j, name in enumerate(header)}
+        cols["mu"] = np.broadcast_to(np.asarray(mu, dtype=np.float64), (k,))
+        t = pa.table(cols).replace_schema_metadata({"com": json.dumps(np.ravel(com).tolist())})
+        atomic_write(path, lambda fh: pq.write_table(t, fh))
+        return
 
     def write(fh):
         text = [",".join(header)]

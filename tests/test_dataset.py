@@ -1,0 +1,224 @@
+"""Dataset scoring: many files into one Parquet folder, in this process and on a local Ray cluster.
+
+The reference is the single-process ``jaxgws score`` of each file. Inputs are small (three files,
+blocks of 8 rows) so that the cost is the Ray cluster (one per module) and its actors' start-up.
+"""
+
+import os
+import signal
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pyarrow")
+
+from jaxgws import cli, dataset  # noqa: E402
+from jaxgws.grasp_files import write_grasps  # noqa: E402
+from jaxgws.mesh import load_mesh  # noqa: E402
+from jaxgws.sampling import sample_grasps  # noqa: E402
+
+BLOCK = 8
+MU = 0.3
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compile_cache(tmp_path_factory):
+    """Workers share this module's persistent XLA cache (not the user's ~/.cache)."""
+    import jax
+
+    if not jax.config.jax_compilation_cache_dir:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("JAXGWS_CACHE_DIR", str(tmp_path_factory.mktemp("xla")))
+            yield
+    else:
+        yield
+
+
+@pytest.fixture(scope="module")
+def banana():
+    return load_mesh("011_banana")
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory, banana):
+    """Three grasp files (.npz 20 rows, .csv 12, .parquet 12) of 3-contact antipodal grasps."""
+    folder = tmp_path_factory.mktemp("grasps")
+    paths = []
+    for i, (ext, k) in enumerate((("npz", 20), ("csv", 12), ("parquet", 12))):
+        g = sample_grasps(banana, 3, k, method="antipodal", seed=40 + i)
+        path = str(folder / f"g{i}.{ext}")
+        write_grasps(path, g.contacts, g.normals, banana.com, MU)
+        paths.append(path)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def single(inputs, banana, tmp_path_factory):
+    """``jaxgws score FILE --chunk 8`` of each file: ``{path: (q, force_closure)}``."""
+    out = tmp_path_factory.mktemp("single")
+    com = [str(c) for c in banana.com]
+    result = {}
+    for i, path in enumerate(inputs):
+        target = str(out / f"r{i}.npz")
+        args = ["score", path, "--com", *com, "--chunk", str(BLOCK), "-o", target, "--quiet"]
+        assert cli.main(args) == 0
+        with np.load(target) as d:
+            result[path] = (d["q"], d["force_closure"])
+    return result
+
+
+def _check_against(table, single, paths):
+    """Every row of every file exactly once, with the single-process Q and force closure."""
+    files = np.asarray(table.column("file").to_pylist())
+    rows = table.column("row").to_numpy()
+    q = table.column("q").to_numpy()
+    fc = table.column("force_closure").to_numpy()
+    assert sorted(set(files)) == sorted(paths)
+    for path in paths:
+        mine = files == path
+        ref_q, ref_fc = single[path]
+        np.testing.assert_array_equal(np.sort(rows[mine]), np.arange(len(ref_q)))  # once each
+        order = np.argsort(rows[mine])
+        np.testing.assert_array_equal(fc[mine][order], ref_fc)
+        np.testing.assert_allclose(q[mine][order], ref_q, rtol=1e-9, atol=1e-15)
+
+
+def _corrupt(folder) -> str:
+    path = os.path.join(folder, "broken.npz")
+    with open(path, "wb") as fh:
+        fh.write(b"PK\x03\x04 this is not a zip archive")
+    return path
+
+
+# --------------------------------------------------------------------------- this process
+
+
+def test_local_engine_matches_single_and_resumes(inputs, single, banana, tmp_path):
+    out = tmp_path / "out"
+    s = dataset.score_dataset(inputs, out, com=banana.com, block_size=BLOCK)
+    assert (s.rows, s.computed, s.reused) == (44, 7, 0)
+    _check_against(dataset.read_results(out), single, inputs)
+    # An interrupted run: two parts lost. Resuming scores those two only; the others stay.
+    parts = sorted(p for p in os.listdir(out) if p.startswith("part-"))
+    for p in parts[1:3]:
+        os.remove(out / p)
+    os.remove(out / dataset.DONE)
+    before = {p: os.stat(out / p).st_mtime_ns for p in parts[3:]}
+    with pytest.raises(ValueError, match="resume"):
+        dataset.score_dataset(inputs, out, com=banana.com, block_size=BLOCK)
+    with pytest.raises(ValueError, match="block_size"):
+        dataset.score_dataset(inputs, out, com=banana.com, block_size=4, resume=True)
+    s = dataset.score_dataset(inputs, out, com=banana.com, block_size=BLOCK, resume=True)
+    assert (s.rows, s.computed, s.reused) == (44, 2, 5)
+    assert {p: os.stat(out / p).st_mtime_ns for p in parts[3:]} == before
+    _check_against(dataset.read_results(out), single, inputs)
+
+
+def test_cli_folder_glob_and_errors(inputs, single, banana, tmp_path, capsys):
+    folder = os.path.dirname(inputs[0])
+    com = [str(c) for c in banana.com]
+    out = str(tmp_path / "cli")
+    pattern = os.path.join(folder, "g*.*")
+    args = ["score", pattern, "--com", *com, "--chunk", str(BLOCK), "-o", out, "--quiet"]
+    assert cli.main(args) == 0
+    _check_against(dataset.read_results(out), single, inputs)
+    # A folder holding a corrupt file: a one-line error naming it; the others are scored.
+    bad_dir = tmp_path / "in"
+    bad_dir.mkdir()
+    for p in inputs:
+        os.link(p, bad_dir / os.path.basename(p))
+    _corrupt(bad_dir)
+    capsys.readouterr()
+    out2 = str(tmp_path / "cli2")
+    args = ["score", str(bad_dir), "--com", *com, "--chunk", str(BLOCK), "-o", out2, "--quiet"]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "broken.npz" in err and "not an .npz" in err and len(err.splitlines()) == 1
+    table = dataset.read_results(out2)
+    assert table.num_rows == 44
+    # No centre of mass anywhere (.csv files hold none): an error naming the file.
+    with pytest.raises(dataset.DatasetError, match=r"g1\.csv: no centre of mass"):
+        dataset.score_dataset(inputs[1], tmp_path / "nocom", block_size=BLOCK)
+
+
+def test_inputs_and_options_are_checked(inputs, tmp_path):
+    with pytest.raises(ValueError, match="matches no file"):
+        dataset.expand_inputs(str(tmp_path / "*.npz"))
+    with pytest.raises(ValueError, match="no such file"):
+        dataset.expand_inputs(str(tmp_path / "missing.npz"))
+    assert dataset.expand_inputs([inputs[0], inputs[0], inputs[1]]) == inputs[:2]
+    for kwargs, name in (
+        ({"engine": "spark"}, "engine"),
+        ({"block_size": 0}, "block_size"),
+        ({"workers": 0}, "workers"),
+        ({"address": "auto"}, "address"),
+        ({"mu": -1.0}, "mu"),
+        ({"com": [0.0, 1.0]}, "com"),
+    ):
+        with pytest.raises(ValueError, match=name):
+            dataset.score_dataset(inputs, tmp_path / "x", **kwargs)
+
+
+# --------------------------------------------------------------------------- Ray
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """One local Ray cluster of 2 CPUs for the module."""
+    ray = pytest.importorskip("ray")
+    pytest.importorskip("ray.data")
+    import logging
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        logging_level=logging.WARNING,
+        runtime_env={"env_vars": {"PYTHONPATH": path}},
+    )
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_two_workers_match_single_even_when_one_is_killed(
+    ray_cluster, inputs, single, banana, tmp_path
+):
+    killed = []
+
+    def kill_first_worker(done):
+        if not killed:  # mid-run: more blocks are queued on both workers
+            killed.append(done.pid)
+            os.kill(done.pid, signal.SIGKILL)
+
+    out = tmp_path / "ray"
+    s = dataset.score_dataset(
+        inputs,
+        out,
+        com=banana.com,
+        engine="ray",
+        workers=2,
+        block_size=BLOCK,
+        progress=kill_first_worker,
+    )
+    assert killed and killed[0] != os.getpid()
+    with pytest.raises(ProcessLookupError):
+        os.kill(killed[0], 0)
+    assert s.rows == 44 and s.engine == "ray"
+    _check_against(dataset.read_results(out), single, inputs)
+
+
+def test_ray_corrupt_file_named_others_kept(ray_cluster, inputs, single, banana, tmp_path):
+    bad = _corrupt(tmp_path)
+    out = tmp_path / "ray-bad"
+    with pytest.raises(dataset.DatasetError, match=r"1 of 4 input files.*broken\.npz: not an"):
+        dataset.score_dataset(
+            [*inputs, bad], out, com=banana.com, engine="ray", workers=2, block_size=BLOCK
+        )
+    _check_against(dataset.read_results(out), single, inputs)
+    # Without the broken file, resuming finds every block done: nothing is scored again.
+    s = dataset.score_dataset(
+        inputs, out, com=banana.com, engine="ray", block_size=BLOCK, resume=True
+    )
+    assert (s.rows, s.computed, s.reused) == (44, 0, 7)
