@@ -125,8 +125,8 @@ def _cone_directions(axis: np.ndarray, half_angle: float, rng: np.random.Generat
     return cos_t[:, None] * axis + sin_t[:, None] * tilt
 
 
-_LEAF = 8  # faces per leaf box of the NumPy ray caster's tree
-_FANOUT = 8  # child boxes per inner box
+_LEAF = 4  # faces per leaf box of the NumPy ray caster's tree
+_FANOUT = 4  # child boxes per inner box
 _RAY_CHUNK = 4096  # rays traversed together: bounds the (ray, box) pair arrays
 _trees: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -211,15 +211,6 @@ def _slab(lo, hi, o, inv, min_distance: float) -> tuple[np.ndarray, np.ndarray]:
     return near, np.minimum(np.minimum(leave[:, 0], leave[:, 1]), leave[:, 2]) >= near
 
 
-def _cross_dot(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """``(a x b) . c`` over axis 1 (size 3), broadcasting the others."""
-    return (
-        (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) * c[:, 0]
-        + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) * c[:, 1]
-        + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) * c[:, 2]
-    )
-
-
 def _leaf_hits(tree: _BoxTree, o, d, leaf, min_distance: float):
     """Moller-Trumbore on the faces of each (ray, leaf) pair: nearest ``t`` and slot, ``(P,)``.
 
@@ -228,13 +219,23 @@ def _leaf_hits(tree: _BoxTree, o, d, leaf, min_distance: float):
     """
     t = tree.tri[leaf]  # (P, 9, _LEAF)
     a, e1, e2 = t[:, 0:3], t[:, 3:6], t[:, 6:9]
-    dd, tv = d[:, :, None], o[:, :, None] - a
-    det = _cross_dot(dd, e2, e1)
+    dx, dy, dz = d[:, 0, None], d[:, 1, None], d[:, 2, None]
+    tv = o[:, :, None] - a
+    # p = d x e2 and q = tv x e1, each used twice.
+    px, py, pz = (
+        dy * e2[:, 2] - dz * e2[:, 1],
+        dz * e2[:, 0] - dx * e2[:, 2],
+        dx * e2[:, 1] - dy * e2[:, 0],
+    )
+    qx = tv[:, 1] * e1[:, 2] - tv[:, 2] * e1[:, 1]
+    qy = tv[:, 2] * e1[:, 0] - tv[:, 0] * e1[:, 2]
+    qz = tv[:, 0] * e1[:, 1] - tv[:, 1] * e1[:, 0]
+    det = px * e1[:, 0] + py * e1[:, 1] + pz * e1[:, 2]
     ok = np.abs(det) > 1e-300  # false for NaN (missing) faces
     inv_det = 1.0 / np.where(ok, det, 1.0)
-    u = _cross_dot(dd, e2, tv) * inv_det
-    v = _cross_dot(tv, e1, dd) * inv_det
-    tt = _cross_dot(tv, e1, e2) * inv_det
+    u = (px * tv[:, 0] + py * tv[:, 1] + pz * tv[:, 2]) * inv_det
+    v = (qx * dx + qy * dy + qz * dz) * inv_det
+    tt = (qx * e2[:, 0] + qy * e2[:, 1] + qz * e2[:, 2]) * inv_det
     hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (tt > min_distance)
     tt = np.where(hit, tt, np.inf)
     k = np.argmin(tt, axis=1)
