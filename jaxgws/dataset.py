@@ -547,8 +547,8 @@ def score_dataset(
         raise ValueError(f"block_size must be a positive integer, got {block_size!r}")
     if workers is not None and (int(workers) != workers or workers < 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if address is not None and engine != "ray":
-        raise ValueError("address is for engine='ray'")
+    if engine != "ray" and (address is not None or workers is not None):
+        raise ValueError("address and workers are for engine='ray'")
     if mu is not None and not (np.isfinite(mu) and mu > 0):
         raise ValueError(f"mu must be finite and > 0, got {mu!r}")
     if not (np.isfinite(torque_scale) and torque_scale >= 0):
@@ -722,6 +722,9 @@ def run_cli(args) -> int:
             file=sys.stderr,
         )
         return 130
+    if args.timings_json:
+        with open(args.timings_json, "w") as fh:
+            json.dump(s._asdict(), fh, indent=1)
     rate = f", {s.rows / s.seconds:,.0f} rows/s" if s.computed and not s.reused else ""
     _say(
         args,

@@ -152,6 +152,7 @@ def test_inputs_and_options_are_checked(inputs, tmp_path):
         ({"block_size": 0}, "block_size"),
         ({"workers": 0}, "workers"),
         ({"address": "auto"}, "address"),
+        ({"workers": 2}, "workers"),
         ({"mu": -1.0}, "mu"),
         ({"com": [0.0, 1.0]}, "com"),
     ):
@@ -182,9 +183,15 @@ def ray_cluster():
     ray.shutdown()
 
 
-def test_ray_two_workers_match_single_even_when_one_is_killed(
-    ray_cluster, inputs, single, banana, tmp_path
-):
+def test_ray_two_workers_kill_and_corrupt_file(ray_cluster, inputs, single, banana, tmp_path):
+    """One Ray run (actor start-up is the cost): 2 workers, one killed by pid mid-run, and an
+    input whose header reads but whose grasps are bad, so a worker meets it. Every good row comes
+    back exactly once with the single-process values; the bad file is named; a resume without it
+    scores nothing again."""
+    contacts = np.zeros((20, 3, 3))
+    contacts[13, 1, 2] = np.nan
+    bad = str(tmp_path / "nan_rows.npz")
+    np.savez(bad, contacts=contacts, normals=np.ones((20, 3, 3)), com=banana.com)
     killed = []
 
     def kill_first_worker(done):
@@ -193,32 +200,21 @@ def test_ray_two_workers_match_single_even_when_one_is_killed(
             os.kill(done.pid, signal.SIGKILL)
 
     out = tmp_path / "ray"
-    s = dataset.score_dataset(
-        inputs,
-        out,
-        com=banana.com,
-        engine="ray",
-        workers=2,
-        block_size=BLOCK,
-        progress=kill_first_worker,
-    )
+    with pytest.raises(dataset.DatasetError, match=r"1 of 4 input files.*nan_rows\.npz: grasp 13"):
+        dataset.score_dataset(
+            [inputs[0], bad, *inputs[1:]],
+            out,
+            com=banana.com,
+            engine="ray",
+            workers=2,
+            block_size=BLOCK,
+            progress=kill_first_worker,
+        )
     assert killed and killed[0] != os.getpid()
     with pytest.raises(ProcessLookupError):
         os.kill(killed[0], 0)
-    assert s.rows == 44 and s.engine == "ray"
     _check_against(dataset.read_results(out), single, inputs)
-
-
-def test_ray_corrupt_file_named_others_kept(ray_cluster, inputs, single, banana, tmp_path):
-    bad = _corrupt(tmp_path)
-    out = tmp_path / "ray-bad"
-    with pytest.raises(dataset.DatasetError, match=r"1 of 4 input files.*broken\.npz: not an"):
-        dataset.score_dataset(
-            [*inputs, bad], out, com=banana.com, engine="ray", workers=2, block_size=BLOCK
-        )
-    _check_against(dataset.read_results(out), single, inputs)
-    # Without the broken file, resuming finds every block done: nothing is scored again.
     s = dataset.score_dataset(
         inputs, out, com=banana.com, engine="ray", block_size=BLOCK, resume=True
     )
-    assert (s.rows, s.computed, s.reused) == (44, 0, 7)
+    assert (s.rows, s.computed, s.reused, s.engine) == (44, 0, 7, "ray")
