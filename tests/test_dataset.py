@@ -83,6 +83,21 @@ def _check_against(table, single, paths):
         np.testing.assert_allclose(q[mine][order], ref_q, rtol=1e-9, atol=1e-15)
 
 
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has exited (a zombie its parent has not reaped yet counts)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+    except OSError:  # no /proc: ask the process table
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+
 def _corrupt(folder) -> str:
     path = os.path.join(folder, "broken.npz")
     with open(path, "wb") as fh:
@@ -210,9 +225,7 @@ def test_ray_two_workers_kill_and_corrupt_file(ray_cluster, inputs, single, bana
             block_size=BLOCK,
             progress=kill_first_worker,
         )
-    assert killed and killed[0] != os.getpid()
-    with pytest.raises(ProcessLookupError):
-        os.kill(killed[0], 0)
+    assert killed and killed[0] != os.getpid() and _gone(killed[0])
     _check_against(dataset.read_results(out), single, inputs)
     s = dataset.score_dataset(
         inputs, out, com=banana.com, engine="ray", block_size=BLOCK, resume=True
