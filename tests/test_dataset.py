@@ -198,6 +198,7 @@ def ray_cluster():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_ray_two_workers_kill_and_corrupt_file(ray_cluster, inputs, single, banana, tmp_path):
     """One Ray run (actor start-up is the cost): 2 workers, one killed by pid mid-run, and an
     input whose header reads but whose grasps are bad, so a worker meets it. Every good row comes
