@@ -4,6 +4,7 @@ The reference is the single-process ``jaxgws score`` of each file. Inputs are sm
 blocks of 8 rows) so that the cost is the Ray cluster (one per module) and its actors' start-up.
 """
 
+import json
 import os
 import signal
 
@@ -228,7 +229,12 @@ def test_ray_two_workers_kill_and_corrupt_file(ray_cluster, inputs, single, bana
         )
     assert killed and killed[0] != os.getpid() and _gone(killed[0])
     _check_against(dataset.read_results(out), single, inputs)
-    s = dataset.score_dataset(
-        inputs, out, com=banana.com, engine="ray", block_size=BLOCK, resume=True
-    )
-    assert (s.rows, s.computed, s.reused, s.engine) == (44, 0, 7, "ray")
+    # The command line's --engine ray, resuming without the bad file: every block is kept.
+    com = [str(c) for c in banana.com]
+    summary = tmp_path / "summary.json"
+    args = ["score", *inputs, "--com", *com, "--chunk", str(BLOCK), "-o", str(out), "--quiet"]
+    args += ["--engine", "ray", "--resume", "--timings-json", str(summary)]
+    assert cli.main(args) == 0
+    s = json.loads(summary.read_text())
+    assert (s["rows"], s["computed"], s["reused"], s["engine"]) == (44, 0, 7, "ray")
+    _check_against(dataset.read_results(out), single, inputs)
