@@ -11,7 +11,9 @@ Submodules: ``reference`` (CPU certified Q and the Qhull-m baseline), ``cbf`` (t
 continuous boundary formulation, for reproduction), ``conic`` (batched SOCP solver), ``synthesis``
 (gradient-based grasp synthesis), ``sharding`` (data parallelism over devices), ``plot``
 (matplotlib helpers); these load on first use. ``xla_options.cpu_options()`` gives the CPU compile
-options the solver's programs use, for a caller's own ``jax.jit`` around it.
+options the solver's programs use, for a caller's own ``jax.jit`` around it. ``import jaxgws.torch``
+gives the same Q on PyTorch tensors, with torch's autograd (``pip install 'jaxgws[torch]'``;
+nothing else imports torch).
 """
 
 import importlib

@@ -1,8 +1,10 @@
 """The PyTorch interface against the JAX API, the certified YCB intervals and finite differences.
 
-Batches are sized so that the file compiles few programs: value calls stay at 9-16 grasps (the
-staged solver's 16-grasp programs, shared with test_quality.py), and every call that needs a
-gradient uses one shape, three banana grasps with contacts, normals and com differentiated.
+Batches are sized so that the file compiles few programs: every value call is on 9-16 banana
+grasps (the staged solver's 16-grasp programs, one set per dtype), the JAX gradient is
+test_quality.py's call (shared through the compilation cache when that file compiled it first), and
+every torch call that needs a gradient uses one shape: three banana grasps with contacts, normals
+and com differentiated.
 """
 
 import subprocess
@@ -25,11 +27,6 @@ MU = 0.3
 @pytest.fixture(scope="module")
 def banana() -> dict:
     return load_certified("011_banana_n3_linf_ts1")
-
-
-@pytest.fixture(scope="module")
-def drill() -> dict:
-    return load_certified("035_power_drill_n4_linf_ts1")
 
 
 def _grad_inputs(banana: dict) -> tuple:
@@ -57,19 +54,19 @@ def test_torch_name_is_pytorch():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_values_equal_jax_and_certified(drill, dtype):
+def test_values_equal_jax_and_certified(banana, dtype):
     """A (4, 4) batch: the same q, direction and closure as the JAX call, q in its interval."""
     np_dtype = np.float64 if dtype == torch.float64 else np.float32
-    c = drill["contacts"][:16].astype(np_dtype)
-    n = drill["normals"][:16].astype(np_dtype)
-    com = drill["com"].astype(np_dtype)
+    c = banana["contacts"][:16].astype(np_dtype)
+    n = banana["normals"][:16].astype(np_dtype)
+    com = banana["com"].astype(np_dtype)
     res = gt.quality(
-        torch.from_numpy(c.reshape(4, 4, 4, 3)),
-        torch.from_numpy(n.reshape(4, 4, 4, 3)),
+        torch.from_numpy(c.reshape(4, 4, 3, 3)),
+        torch.from_numpy(n.reshape(4, 4, 3, 3)),
         torch.from_numpy(com),
         mu=MU,
     )
-    ref = jaxgws.quality(c, n, com, mu=np_dtype(MU))
+    ref = jaxgws.quality(c, n, com, mu=MU)
     assert isinstance(res.q, torch.Tensor) and res.q.shape == (4, 4) and res.q.dtype == dtype
     assert res.direction.shape == (4, 4, 6) and res.force_closure.dtype == torch.bool
     rtol = 1e-12 if dtype == torch.float64 else 1e-5
@@ -78,7 +75,7 @@ def test_values_equal_jax_and_certified(drill, dtype):
         res.direction.numpy().reshape(16, 6), np.asarray(ref.direction), atol=1e-4
     )
     np.testing.assert_array_equal(res.force_closure.numpy().ravel(), np.asarray(ref.force_closure))
-    rel = np.abs(res.q.numpy().ravel() - drill["q_upper"][:16]) / drill["q_upper"][:16]
+    rel = np.abs(res.q.numpy().ravel() - banana["q_upper"][:16]) / banana["q_upper"][:16]
     assert rel.max() <= (1e-6 if dtype == torch.float64 else 1e-2)
 
 
@@ -86,10 +83,9 @@ def test_gradients_equal_jax_and_finite_differences(banana):
     c, n, com = _grad_inputs(banana)
     q = gt.ferrari_canny(c, n, com, mu=MU)
     assert q.requires_grad and q.shape == (3,)
-    # The gradient path solves in one program: the same values as the staged JAX call.
-    np.testing.assert_allclose(
-        q.detach().numpy(), np.asarray(jaxgws.ferrari_canny(*_np(c, n, com), mu=MU)), rtol=1e-10
-    )
+    # The gradient path solves in one program: q in the certified intervals.
+    rel = np.abs(q.detach().numpy() - banana["q_upper"][:3]) / banana["q_upper"][:3]
+    assert rel.max() <= 1e-6
     q.sum().backward()
     assert all(torch.isfinite(t.grad).all() and t.grad.abs().max() > 0 for t in (c, n, com))
     # The JAX API's gradient of grasp 0 (the same call as test_quality.py's gradient test).
@@ -116,10 +112,6 @@ def test_gradients_equal_jax_and_finite_differences(banana):
     fd = (qs[0] - qs[1]) / (2 * step)
     analytic = np.einsum("kd,kjd->kj", grad, d)
     np.testing.assert_allclose(analytic, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
-
-
-def _np(*tensors):
-    return tuple(t.detach().numpy() for t in tensors)
 
 
 def test_gradcheck_float64(banana):
@@ -198,17 +190,19 @@ def test_bad_tensors_give_the_jax_errors(change, requires_grad):
     assert type(got) is type(expected) and str(got) == str(expected)
 
 
-def test_integer_tensors_behave_as_in_jax():
-    """Integer tensors are cast to float as the JAX API casts them, and carry no gradient;
-    torch itself refuses requires_grad on them."""
+def test_integer_tensors_behave_as_in_jax(banana):
+    """Integer tensors are cast to float as the JAX API casts them (torch itself refuses
+    requires_grad on them, so they never take the gradient path)."""
     with pytest.raises(RuntimeError):
         torch.ones(3, dtype=torch.int64).requires_grad_()
-    c = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
-    n = -c + 0.0
-    got = gt.ferrari_canny(torch.from_numpy(c), torch.from_numpy(n), torch.zeros(3), mu=1)
-    want = jaxgws.ferrari_canny(c, n, np.zeros(3), mu=1)
-    assert got.dtype == torch.float64 and not got.requires_grad
-    np.testing.assert_allclose(got.numpy(), np.asarray(want), rtol=1e-12)
+    # Banana grasps in whole millimetres: the 16-grasp programs of the float64 value test.
+    c = np.round(1000 * banana["contacts"][:16]).astype(np.int64)
+    com = np.round(1000 * banana["com"]).astype(np.int32)
+    n = torch.from_numpy(banana["normals"][:16])
+    got = gt.ferrari_canny(torch.from_numpy(c), n, torch.from_numpy(com), mu=MU)
+    want = np.asarray(jaxgws.ferrari_canny(c, banana["normals"][:16], com, mu=MU))
+    assert got.dtype == torch.float64 and not got.requires_grad and np.count_nonzero(want) > 0
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-12)
 
 
 def test_float64_without_x64_is_refused():
