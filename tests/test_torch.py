@@ -7,6 +7,8 @@ every torch call that needs a gradient uses one shape: three banana grasps with 
 and com differentiated.
 """
 
+import ast
+import pathlib
 import subprocess
 import sys
 
@@ -40,10 +42,17 @@ def _grad_inputs(banana: dict) -> tuple:
 
 
 def test_import_jaxgws_does_not_import_torch():
-    code = (
-        "import sys, jaxgws, jaxgws.quality, jaxgws.cli, jaxgws.synthesis; "
-        "assert 'torch' not in sys.modules, 'torch imported'"
-    )
+    """No module but jaxgws/torch.py names torch, and importing jaxgws leaves it unloaded."""
+    root = pathlib.Path(jaxgws.__file__).parent
+    for path in root.glob("*.py"):
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module.split(".")[0])
+        assert ("torch" in names) == (path.name == "torch.py"), path.name
+    code = "import sys, jaxgws; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
