@@ -65,7 +65,7 @@ def machine() -> dict:
 def grasps(batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     with np.load(ROOT / "tests" / "data" / "035_power_drill_n4_linf_ts1.npz") as d:
         index = np.arange(batch) % len(d["contacts"])
-        return d["contacts"][index], d["normals"][index], np.broadcast_to(d["com"], (batch, 3))
+        return d["contacts"][index], d["normals"][index], np.tile(d["com"], (batch, 1))
 
 
 def calls(c: np.ndarray, n: np.ndarray, com: np.ndarray) -> dict:
