@@ -377,6 +377,9 @@ def solve(
     dtype = jnp.result_type(prob.P, prob.q, prob.A, float)
     prob = Problem(*(jnp.asarray(v, dtype) for v in prob))
     f64 = dtype == jnp.float64
+    # Equality rows get a stiffer rho (OSQP's 1e3), less in float32: the factor multiplies the
+    # condition of the x-system, and float32's Cholesky error then holds the iterates ~1e-4 off.
+    eq_factor = 1e3 if f64 else 10.0
     eps_abs = (1e-10 if f64 else 1e-5) if eps_abs is None else eps_abs
     eps_rel = (1e-10 if f64 else 1e-5) if eps_rel is None else eps_rel
     eps_inf = (1e-7 if f64 else 1e-4) if eps_infeasible is None else eps_infeasible
@@ -390,7 +393,7 @@ def solve(
     eye = jnp.eye(n, dtype=dtype)
 
     def rho_vector(r):
-        return jnp.where(eq_rows, 1e3 * r, r)
+        return jnp.where(eq_rows, eq_factor * r, r)
 
     def admm_step(_, carry):
         x, z, y, _, _, chol, rv = carry

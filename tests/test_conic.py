@@ -311,6 +311,19 @@ def test_float32_and_no_recompile():
     assert conic.solve._cache_size() == before
 
 
+def test_float32_batch_solved_near_float64():
+    """float32 reaches its tolerance on every problem (not only where rounding is kind)."""
+    problems = [_random_feasible(np.random.default_rng(100 + i)) for i in range(16)]
+    ref = SOLVE(_stack(problems))
+    batch = conic.Problem(
+        *(jnp.asarray(np.stack(f), jnp.float32) for f in zip(*problems, strict=True))
+    )
+    sol = jax.jit(jax.vmap(lambda p: conic.solve(p, CONES)))(batch)
+    assert np.all(np.asarray(sol.status) == conic.SOLVED)
+    obj, obj64 = np.asarray(sol.objective, float), np.asarray(ref.objective)
+    assert np.all(np.abs(obj - obj64) <= 2e-3 * np.maximum(np.abs(obj64), 1.0))
+
+
 def test_bad_structure_raises():
     prob = conic.Problem(*map(jnp.asarray, _random_feasible(np.random.default_rng(0))))
     with pytest.raises(ValueError):
