@@ -75,9 +75,23 @@ def _concrete(x: ArrayLike) -> np.ndarray | None:
     return np.asarray(x)
 
 
+_HALF = (jnp.float16, jnp.bfloat16)
+
+
 def _as_float_array(name: str, x: ArrayLike) -> jax.Array:
     if isinstance(x, (str, bytes)) or x is None:
         raise TypeError(f"{name} must be a numeric array, got {type(x).__name__}")
+    if isinstance(x, (list, tuple)):
+        kind = type(x).__name__
+        # Nested sequences of numbers, as NumPy reads them (ragged or non-numeric ones fail here).
+        try:
+            x = np.asarray(x)
+        except ValueError as err:
+            raise TypeError(f"{name} must be a numeric array, got a ragged {kind}") from err
+        if x.dtype == object or x.dtype.kind in "USV":
+            raise TypeError(f"{name} must be a numeric array, got a {kind} of {x.dtype}")
+        if x.dtype == np.float64:
+            x = x.astype(jnp.result_type(float))  # Python floats follow JAX's default float
     try:
         dtype = jnp.result_type(x)
     except TypeError as err:
@@ -86,6 +100,11 @@ def _as_float_array(name: str, x: ArrayLike) -> jax.Array:
         raise TypeError(f"{name} must be real floating point, got dtype {dtype}")
     if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
         raise TypeError(f"{name} must be real floating point, got dtype {dtype}")
+    if dtype in _HALF:
+        # Half precision rounds a_i's cancelling terms to ~1e-3 relative: Q and its flag are noise.
+        raise TypeError(
+            f"{name} has dtype {dtype}; half precision is not supported, use float32 or float64"
+        )
     return jnp.asarray(
         x, dtype=jnp.result_type(float) if jnp.issubdtype(dtype, jnp.integer) else dtype
     )
@@ -118,6 +137,8 @@ def make_grasp(
 ) -> Grasp:
     """Validate user input and broadcast it to one batch shape.
 
+    Every array argument may be a NumPy or JAX array, a scalar or a (nested) list or tuple.
+
     Args:
       contacts: ``(..., n, 3)`` contact points, ``n >= 2``.
       normals: ``(..., n, 3)`` inward normals (any non-zero length; normalised here).
@@ -127,7 +148,7 @@ def make_grasp(
       torsion: scalar or batch-shaped, ``>= 0``.
 
     Raises:
-      TypeError: non-numeric, boolean or complex input.
+      TypeError: non-numeric, boolean, complex or half-precision (float16, bfloat16) input.
       ValueError: wrong shapes, NaN/inf, zero normals, out-of-range coefficients.
     """
     contacts = _as_float_array("contacts", contacts)

@@ -21,6 +21,7 @@ value is re-evaluated differentiably, so ``jax.grad`` needs no differentiation t
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -848,6 +849,8 @@ def quality(
         raise ValueError("torsion is used by contact_model='soft' only; set contact_model='soft'")
     grasp = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
     batch = grasp.batch_shape
+    if math.prod(batch) == 0:
+        return _empty_result(batch, grasp.contacts.dtype)
     if method != "exact":
         q = _baseline(grasp, norm, soft, method)
         zeros = jnp.zeros(batch + (6,), q.dtype)
@@ -857,6 +860,13 @@ def quality(
         grasp = grasp._replace(torsion=jnp.zeros_like(grasp.torsion))
     q, u, closure = _solve_flat(grasp.flatten(), norm, soft, options, _device_list(devices))
     return QualityResult(q.reshape(batch), u.reshape(batch + (6,)), closure.reshape(batch))
+
+
+def _empty_result(batch: tuple[int, ...], dtype: jnp.dtype) -> QualityResult:
+    """The result of an empty batch (no grasp to solve, nothing to compile)."""
+    return QualityResult(
+        jnp.zeros(batch, dtype), jnp.zeros(batch + (6,), dtype), jnp.zeros(batch, bool)
+    )
 
 
 def ferrari_canny(

@@ -386,6 +386,33 @@ def test_wrong_types_raise():
         ferrari_canny(np.ones((3, 3)), np.ones((3, 3), bool), np.zeros(3), mu=0.3)
 
 
+def test_half_precision_rejected_naming_the_argument():
+    c, n = np.eye(3) * 0.05, -np.eye(3)
+    for dtype in (jnp.float16, jnp.bfloat16):
+        with pytest.raises(TypeError, match="normals has dtype .*half precision"):
+            ferrari_canny(c, jnp.asarray(n, dtype), np.zeros(3), mu=0.3)
+        with pytest.raises(TypeError, match="contacts has dtype"):
+            quality(np.asarray(c, dtype), n, np.zeros(3), mu=0.3)
+
+
+def test_lists_and_tuples_accepted():
+    c = [[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0], [0.0, 0.05, 0.0]]
+    n = ((-1, 0, 0), (1, 0, 0), (0, -1, 0))
+    want = ferrari_canny(np.asarray(c), np.asarray(n, float), np.zeros(3), mu=0.3)
+    got = ferrari_canny(c, n, (0, 0, 0), mu=0.3, torque_scale=[1.0])
+    assert got.dtype == jnp.float64 and float(want) > 0
+    np.testing.assert_allclose(np.asarray(got), [float(want)], rtol=1e-12)
+    with pytest.raises(TypeError, match="contacts must be a numeric array, got a ragged list"):
+        ferrari_canny([[0.0, 0.0], [1.0]], n, (0, 0, 0), mu=0.3)
+
+
+def test_empty_batch_gives_empty_results():
+    r = quality(np.zeros((0, 3, 3)), np.ones((0, 3, 3)), np.zeros(3), mu=0.3)
+    assert r.q.shape == (0,) and r.direction.shape == (0, 6) and r.force_closure.shape == (0,)
+    q = ferrari_canny(np.zeros((2, 0, 4, 3)), np.ones((2, 0, 4, 3)), np.zeros(3), mu=0.3)
+    assert q.shape == (2, 0) and q.dtype == jnp.float64
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     shape=st.lists(st.integers(0, 4), min_size=1, max_size=4),
@@ -394,7 +421,8 @@ def test_wrong_types_raise():
 def test_hypothesis_bad_shapes_and_values(shape, nan_at):
     """Any malformed shape or a NaN anywhere gives a ValueError before any solve."""
     shape = tuple(shape)
-    valid = len(shape) >= 2 and shape[-1] == 3 and shape[-2] >= 2 and all(s > 0 for s in shape)
+    # Empty batch axes are valid (an empty result); empty contact or coordinate axes are not.
+    valid = len(shape) >= 2 and shape[-1] == 3 and shape[-2] >= 2
     contacts = np.ones(shape)
     normals = np.ones(shape)
     com = np.zeros(3)
