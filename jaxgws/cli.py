@@ -14,8 +14,8 @@ register their own commands the same way, e.g. ``jaxgws/cli_synth.py``::
 Keep module-level imports of such modules light (import JAX inside ``run``): the parser, and so
 ``jaxgws --help``, is built from all of them.
 
-User errors (bad files, bad options) print ``jaxgws: error: ...`` and exit with status 2, without a
-traceback.
+User errors (bad files, bad options, an output path that cannot be written) print one line
+``jaxgws: error: ...`` and exit with status 2, without a traceback, before any work is done.
 
 Grasp and result files are read and written by :mod:`jaxgws.grasp_files` (formats there).
 Command-line values win over values stored in the file (``--com`` / ``--mesh`` over ``com``,
@@ -25,6 +25,7 @@ Command-line values win over values stored in the file (``--com`` / ``--mesh`` o
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
 import importlib.util
 import json
@@ -43,6 +44,7 @@ from jaxgws.grasp_files import (
     GraspFileError,
     atomic_write,
     check_suffix,
+    check_writable,
     have_pyarrow,
     read_grasps,
     write_grasps,
@@ -167,17 +169,70 @@ def _setup_devices(args: argparse.Namespace) -> None:
         print("jaxgws: warning: JAX is already running; --cpu-devices ignored", file=sys.stderr)
 
 
+def _add_contact_model(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--contact-model",
+        choices=("hard", "soft"),
+        default="hard",
+        help="hard fingers (point contacts with friction) or soft ones (with torsional friction)",
+    )
+    p.add_argument(
+        "--torsion",
+        type=float,
+        default=None,
+        metavar="GAMMA",
+        help="torsional friction coefficient gamma (m) of soft fingers, |tau_n| <= gamma f_n",
+    )
+
+
+def contact_model_args(args: argparse.Namespace) -> tuple[str, float]:
+    """``(contact_model, torsion)`` of ``--contact-model``/``--torsion``, checked."""
+    model, torsion = args.contact_model, args.torsion
+    if model == "hard":
+        if torsion is not None:
+            raise CliError("--torsion is for soft fingers: add --contact-model soft")
+        return model, 0.0
+    if torsion is None:
+        raise CliError("--contact-model soft needs --torsion GAMMA (m)")
+    check_number("--torsion", torsion, minimum=0.0)
+    return model, float(torsion)
+
+
+def check_number(
+    name: str, value: float, *, minimum: float | None = None, above: float | None = None
+) -> None:
+    """Raise a :class:`CliError` unless ``value`` is finite and ``>= minimum`` / ``> above``."""
+    if not np.isfinite(value):
+        raise CliError(f"{name} must be a finite number, got {value}")
+    if minimum is not None and value < minimum:
+        raise CliError(f"{name} must be >= {minimum:g}, got {value}")
+    if above is not None and value <= above:
+        raise CliError(f"{name} must be > {above:g}, got {value}")
+
+
+def check_output(path: str, what: str = "the output") -> None:
+    """The output path's checks (:func:`jaxgws.grasp_files.check_writable`) as a user error."""
+    try:
+        check_writable(path, what)
+    except GraspFileError as err:
+        raise CliError(str(err)) from err
+
+
 # --------------------------------------------------------------------------- scoring
 
 
 class _StagedExact:
     """The exact scorer: ``quality`` on host arrays, over all local devices (see make_scorer)."""
 
-    def __init__(self, norm: str, torque_scale: float):
+    def __init__(self, norm: str, torque_scale: float, contact_model: str = "hard", torsion=0.0):
         self.norm, self.torque_scale = norm, torque_scale
+        self.contact_model, self.torsion = contact_model, torsion
 
     def compile(self, contacts, normals, com, mu, size: int | None = None) -> None:
         from jaxgws.quality import compile_for
+
+        if self.contact_model != "hard":
+            return  # compile_for knows hard fingers only: soft ones compile in the first chunk
 
         size = len(contacts) if size is None else size
         compile_for(
@@ -193,20 +248,31 @@ class _StagedExact:
     def __call__(self, contacts, normals, com, mu, size: int | None = None):
         from jaxgws.quality import quality
 
-        r = quality(contacts, normals, com, mu=mu, norm=self.norm, torque_scale=self.torque_scale)
+        r = quality(
+            contacts,
+            normals,
+            com,
+            mu=mu,
+            norm=self.norm,
+            torque_scale=self.torque_scale,
+            contact_model=self.contact_model,
+            torsion=self.torsion,
+        )
         return np.asarray(r.q), np.asarray(r.force_closure)
 
 
-def make_scorer(method: str, norm: str, torque_scale: float) -> Callable[..., tuple]:
+def make_scorer(
+    method: str, norm: str, torque_scale: float, contact_model: str = "hard", torsion: float = 0.0
+) -> Callable[..., tuple]:
     """``score(contacts, normals, com, mu) -> (q, force_closure)`` on flat batches (host arrays).
 
     ``"exact"`` runs :func:`jaxgws.quality.quality` (compiled once per chunk size) in its staged
     form, which skips the descent for grasps a seed already certifies as not force closure, with
     every block split over the local devices. ``"cbf"`` and ``"qhull"`` call the reproduction paths
-    as they are (their force-closure flag is ``q > 0``).
+    as they are (their force-closure flag is ``q > 0``; hard fingers only).
     """
     if method == "exact":
-        return _StagedExact(norm, torque_scale)
+        return _StagedExact(norm, torque_scale, contact_model, torsion)
     if method == "cbf":
         from jaxgws import cbf
 
@@ -226,10 +292,12 @@ def make_scorer(method: str, norm: str, torque_scale: float) -> Callable[..., tu
     return score_qhull
 
 
-def _import_scorer(method: str, norm: str, torque_scale: float):
+def _import_scorer(
+    method: str, norm: str, torque_scale: float, contact_model: str = "hard", torsion: float = 0.0
+):
     module = {"exact": "jaxgws.quality", "cbf": "jaxgws.cbf", "qhull": "jaxgws.reference"}[method]
     try:
-        return make_scorer(method, norm, torque_scale)
+        return make_scorer(method, norm, torque_scale, contact_model, torsion)
     except ImportError as err:
         raise CliError(
             f"--method {method} needs {module}, which cannot be imported: {err}"
@@ -240,13 +308,43 @@ def _chunk_name(i: int) -> str:
     return f"chunk_{i:06d}.npz"
 
 
-def _read_chunk(path: str, size: int) -> tuple[np.ndarray, np.ndarray] | None:
+def _run_key(manifest: dict[str, Any]) -> str:
+    """A digest of the run's inputs and options: chunks of another run do not verify."""
+    return hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()
+
+
+def _chunk_digest(key: str, i: int, q: np.ndarray, fc: np.ndarray) -> str:
+    h = hashlib.sha256(f"{key}:{i}:".encode())
+    h.update(np.ascontiguousarray(q, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(fc, dtype=np.uint8).tobytes())
+    return h.hexdigest()
+
+
+def _write_chunk(path: str, key: str, i: int, q: np.ndarray, fc: np.ndarray) -> None:
+    digest = np.array(_chunk_digest(key, i, q, fc))
+    atomic_write(path, lambda fh: np.savez(fh, q=q, force_closure=fc, sha256=digest))
+
+
+def _read_chunk(path: str, size: int, key: str, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """A finished chunk, or None when it is missing, unreadable or fails its checksum."""
     try:
-        with np.load(path) as d:
-            q, fc = d["q"], d["force_closure"]
+        with np.load(path, allow_pickle=False) as d:
+            q, fc, digest = d["q"], d["force_closure"], str(d["sha256"])
     except Exception:
         return None  # unreadable: recompute it
-    return (q, fc) if q.shape == (size,) and fc.shape == (size,) else None
+    if q.shape != (size,) or fc.shape != (size,) or q.dtype != np.float64 or fc.dtype != bool:
+        return None
+    return (q, fc) if digest == _chunk_digest(key, i, q, fc) else None
+
+
+def _drop_unstarted(folder: str) -> None:
+    """Remove a partial folder that holds no chunk, so that it cannot block a corrected rerun."""
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return
+    if not any(n.startswith("chunk_") for n in names):
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _prepare_partial(folder: str, manifest: dict[str, Any], resume: bool) -> None:
@@ -303,6 +401,7 @@ def _configure_score(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--norm", choices=("linf", "l1"), default="linf")
     p.add_argument("--method", choices=("exact", "cbf", "qhull"), default="exact")
+    _add_contact_model(p)
     p.add_argument(
         "--torque-scale",
         default="1",
@@ -328,8 +427,33 @@ def run_score(args: argparse.Namespace) -> int:
         raise CliError(f"{args.output}: writing .parquet needs pyarrow; write .npz or .csv instead")
     if args.chunk < 1:
         raise CliError(f"--chunk must be >= 1, got {args.chunk}")
-    if args.mu is not None and not (np.isfinite(args.mu) and args.mu > 0):
-        raise CliError(f"--mu must be > 0, got {args.mu}")
+    if args.mu is not None:
+        check_number("--mu", args.mu, above=0.0)
+    if args.com is not None:
+        for value in args.com:
+            check_number("--com", value)
+    contact_model, torsion = contact_model_args(args)
+    if contact_model != "hard" and args.method != "exact":
+        raise CliError(f"--method {args.method} scores hard fingers only: use --method exact")
+    if args.stop_after_chunks is not None and args.stop_after_chunks < 0:
+        raise CliError("--stop-after-chunks must be >= 0")
+    if args.torque_scale == "mesh":
+        if args.mesh is None:
+            raise CliError("--torque-scale mesh needs --mesh")
+    else:
+        try:
+            torque_scale = float(args.torque_scale)
+        except ValueError:
+            raise CliError(
+                f"--torque-scale must be a number or 'mesh', not {args.torque_scale!r}"
+            ) from None
+        check_number("--torque-scale", torque_scale, minimum=0.0)
+    check_output(args.output)
+    folder = args.output + ".partial"
+    if os.path.lexists(folder) and not os.path.isdir(folder):
+        raise CliError(f"{folder}: exists and is not a folder; remove it")
+    if args.timings_json:
+        check_output(args.timings_json, "--timings-json")
     g = read_grasps(args.grasps)
     k = g.contacts.shape[0]
 
@@ -350,24 +474,13 @@ def run_score(args: argparse.Namespace) -> int:
     else:
         raise CliError(f"{args.grasps}: no centre of mass in the file: give --mesh or --com")
     if args.torque_scale == "mesh":
-        if mesh is None:
-            raise CliError("--torque-scale mesh needs --mesh")
         torque_scale = 1.0 / mesh.length
-    else:
-        try:
-            torque_scale = float(args.torque_scale)
-        except ValueError:
-            raise CliError(
-                f"--torque-scale must be a number or 'mesh', not {args.torque_scale!r}"
-            ) from None
-        if not (np.isfinite(torque_scale) and torque_scale >= 0):
-            raise CliError(f"--torque-scale must be >= 0, got {torque_scale}")
     mu = np.asarray(args.mu if args.mu is not None else (g.mu if g.mu is not None else DEFAULT_MU))
     com_b = np.broadcast_to(com, (k, 3))
     mu_b = np.broadcast_to(mu, (k,)).astype(np.float64)
 
     _setup_jax(args)
-    scorer = _import_scorer(args.method, args.norm, torque_scale)
+    scorer = _import_scorer(args.method, args.norm, torque_scale, contact_model, torsion)
     stat = os.stat(args.grasps)
     manifest = {
         "input": os.path.abspath(args.grasps),
@@ -378,17 +491,31 @@ def run_score(args: argparse.Namespace) -> int:
         "method": args.method,
         "norm": args.norm,
         "torque_scale": torque_scale,
+        "contact_model": contact_model,
+        "torsion": torsion,
         "com": np.asarray(com).ravel().tolist() if np.ndim(com) == 1 else "per grasp",
         "mu": float(mu) if mu.ndim == 0 else "per grasp",
         "float32": bool(args.float32),
     }
-    folder = args.output + ".partial"
+    fresh = not os.path.isdir(folder)
     _prepare_partial(folder, manifest, args.resume)
+    try:
+        return _score_chunks(args, g, com_b, mu_b, scorer, manifest, folder, t0)
+    except BaseException:
+        if fresh:
+            _drop_unstarted(folder)
+        raise
+
+
+def _score_chunks(args, g, com_b, mu_b, scorer, manifest, folder, t0) -> int:
+    """Score the chunks not yet in ``folder``, then write the output and drop the folder."""
+    k = g.contacts.shape[0]
+    key = _run_key(manifest)
     starts = list(range(0, k, args.chunk))
     done = {
         i: r
         for i, s in enumerate(starts)
-        if (r := _read_chunk(os.path.join(folder, _chunk_name(i)), min(args.chunk, k - s)))
+        if (r := _read_chunk(os.path.join(folder, _chunk_name(i)), min(args.chunk, k - s), key, i))
     }
     t_load = time.perf_counter() - t0
 
@@ -415,8 +542,7 @@ def run_score(args: argparse.Namespace) -> int:
             t_compute += time.perf_counter() - t
             t = time.perf_counter()
             q, fc = np.asarray(q, dtype=np.float64), np.asarray(fc, dtype=bool)
-            path = os.path.join(folder, _chunk_name(i))
-            atomic_write(path, lambda fh, q=q, fc=fc: np.savez(fh, q=q, force_closure=fc))
+            _write_chunk(os.path.join(folder, _chunk_name(i)), key, i, q, fc)
             t_write += time.perf_counter() - t
             done[i] = (q, fc)
             ran += 1
@@ -425,17 +551,29 @@ def run_score(args: argparse.Namespace) -> int:
     t = time.perf_counter()
     q = np.concatenate([done[i][0] for i in range(len(starts))])
     fc = np.concatenate([done[i][1] for i in range(len(starts))])
-    meta = {k: v for k, v in manifest.items() if k in ("method", "norm", "torque_scale")}
-    meta["mu"] = mu
-    write_results(args.output, q, fc, meta)
+    kept = ("method", "norm", "torque_scale", "contact_model", "torsion")
+    meta = {name: v for name, v in manifest.items() if name in kept}
+    meta["mu"] = mu_b[0] if manifest["mu"] != "per grasp" else mu_b
+    try:
+        write_results(args.output, q, fc, meta)
+    except OSError as err:
+        raise CliError(
+            f"{args.output}: cannot write ({err.strerror}); the chunks are kept in {folder}, "
+            "rerun with --resume"
+        ) from err
     shutil.rmtree(folder)
     t_write += time.perf_counter() - t
 
     timings = {"load": t_load, "compile": t_compile, "compute": t_compute, "write": t_write}
     timings.update(grasps=k, chunks=len(starts), computed_chunks=ran)
     if args.timings_json:
-        with open(args.timings_json, "w") as fh:
-            json.dump(timings, fh, indent=1)
+        text = json.dumps(timings, indent=1).encode()
+        try:
+            atomic_write(args.timings_json, lambda fh: fh.write(text))
+        except OSError as err:  # the results are written: say so
+            raise CliError(
+                f"wrote {args.output}, but not {args.timings_json} ({err.strerror})"
+            ) from err
     rate = f", {_rate(k, t_compute)} grasps/s" if t_compute > 0 and ran == len(starts) else ""
     _say(
         args,
@@ -475,8 +613,8 @@ def run_sample(args: argparse.Namespace) -> int:
     check_suffix(args.output, (".npz", ".csv"), "a grasp output")
     if args.contacts < 2 or args.count < 1:
         raise CliError("--contacts must be >= 2 and --count >= 1")
-    if not args.mu > 0:
-        raise CliError(f"--mu must be > 0, got {args.mu}")
+    check_number("--mu", args.mu, above=0.0)
+    check_output(args.output)
     try:
         mesh = load_mesh(args.mesh)
     except ValueError as err:
@@ -536,6 +674,10 @@ def run_demo(args: argparse.Namespace) -> int:
 
     if args.contacts < 2 or args.count < 1:
         raise CliError("--contacts must be >= 2 and --count >= 1")
+    if args.top < 1:
+        raise CliError(f"--top must be >= 1, got {args.top}")
+    check_number("--mu", args.mu, above=0.0)
+    check_output(args.output)
     _setup_jax(args)
     try:
         mesh = load_mesh(args.object)

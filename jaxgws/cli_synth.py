@@ -14,7 +14,6 @@ on its own through :func:`add_parser` and :func:`run`.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 
@@ -32,6 +31,14 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mu", type=float, default=0.3, help="friction coefficient (default 0.3)")
     p.add_argument("--norm", choices=("linf", "l1"), default="linf")
     p.add_argument("--torque-scale", type=float, default=1.0, help="lambda (1/m), default 1")
+    p.add_argument(
+        "--contact-model", choices=("hard", "soft"), default="hard",
+        help="hard fingers, or soft ones with torsional friction (--torsion)",
+    )  # fmt: skip
+    p.add_argument(
+        "--torsion", type=float, default=None, metavar="GAMMA",
+        help="torsional friction coefficient gamma (m) of soft fingers",
+    )  # fmt: skip
     p.add_argument(
         "--lr", type=float, default=None, help="Adam step (m); default 0.06 * length at 300 steps"
     )
@@ -119,20 +126,46 @@ def _plots(mesh, res, best: int, mu: float, stem: str) -> list[str]:
     return paths
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run ``synth``; returns the exit status."""
+def _check_args(args: argparse.Namespace) -> tuple[str, float]:
+    """Every option checked before any work; returns ``(contact_model, torsion)``."""
+    from jaxgws.cli import check_number, check_output, contact_model_args
+
     if args.contacts < 2:
         raise _error(f"--contacts must be >= 2, got {args.contacts}")
-    for name in ("batch", "steps", "keep"):
+    for name in ("batch", "steps", "keep", "reseed_starts"):
         if getattr(args, name) < 1:
-            raise _error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    if not args.mu > 0:
-        raise _error(f"--mu must be > 0, got {args.mu}")
+            raise _error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("exact_every", "restarts"):
+        if getattr(args, name) < 0:
+            raise _error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    check_number("--mu", args.mu, above=0.0)
+    check_number("--torque-scale", args.torque_scale, minimum=0.0)
+    check_number("--min-distance", args.min_distance, minimum=0.0)
+    if args.lr is not None:
+        check_number("--lr", args.lr, above=0.0)
+    for name, values in (("--box", args.box), ("--sphere", args.sphere)):
+        for v in values or ():
+            check_number(name, v)
+    if args.box is not None and not all(
+        a < b for a, b in zip(args.box[:3], args.box[3:], strict=True)
+    ):
+        raise _error("--box: each lower corner coordinate must be below the upper one")
+    if args.sphere is not None:
+        check_number("--sphere radius", args.sphere[3], above=0.0)
+    model = contact_model_args(args)
     if not args.output.endswith(".npz"):
         raise _error(f"--output must end in .npz, got {args.output}")
-    folder = os.path.dirname(os.path.abspath(args.output))
-    if not os.path.isdir(folder):
-        raise _error(f"output folder does not exist: {folder}")
+    check_output(args.output)
+    if not args.no_plot:
+        stem = args.output[: -len(".npz")]
+        for path in (f"{stem}.png", f"{stem}_q.png"):
+            check_output(path, "a figure")
+    return model
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``synth``; returns the exit status."""
+    contact_model, torsion = _check_args(args)
     region = None
     if args.box is not None:
         region = (np.array(args.box[:3]), np.array(args.box[3:]))
@@ -177,6 +210,8 @@ def run(args: argparse.Namespace) -> int:
             lr=args.lr,
             seed=args.seed,
             torque_scale=args.torque_scale,
+            contact_model=contact_model,
+            torsion=torsion,
             min_distance=args.min_distance,
             region=region,
             normals=args.normals,
@@ -194,8 +229,9 @@ def run(args: argparse.Namespace) -> int:
 
     score = np.where(res.feasible, res.q, -1.0)
     order = np.argsort(-score, kind="stable")[: args.keep]
-    np.savez(
-        args.output,
+    from jaxgws.grasp_files import atomic_write
+
+    arrays = dict(
         contacts=res.contacts[order],
         normals=res.normals[order],
         faces=res.faces[order],
@@ -206,8 +242,11 @@ def run(args: argparse.Namespace) -> int:
         mu=np.float64(args.mu),
         torque_scale=np.float64(args.torque_scale),
         norm=np.array(args.norm),
+        contact_model=np.array(contact_model),
+        torsion=np.float64(torsion),
         mesh=np.array(mesh.name),
     )
+    atomic_write(args.output, lambda fh: np.savez(fh, **arrays))
     written = [args.output]
     if not args.no_plot:
         stem = args.output[: -len(".npz")]

@@ -280,6 +280,32 @@ def atomic_write(path: str, write: Callable[[Any], None]) -> None:
             os.remove(tmp)
 
 
+def check_writable(path: str, what: str = "the output") -> None:
+    """Raise :class:`GraspFileError` unless ``path`` can be written (or replaced) as a file.
+
+    Checked before any work: ``path`` is not a folder or other non-file, its folder exists, an
+    existing file is not read-only, and a temporary file can be created beside it (what
+    :func:`atomic_write` needs).
+    """
+    if os.path.isdir(path):
+        raise GraspFileError(f"{path}: {what} is a folder; name a file")
+    if os.path.lexists(path) and not os.path.isfile(path):
+        raise GraspFileError(f"{path}: {what} exists and is not a regular file")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        why = "is not a folder" if os.path.exists(folder) else "does not exist"
+        raise GraspFileError(f"{path}: the folder of {what}, {folder}, {why}")
+    if os.path.exists(path) and not os.access(path, os.W_OK):
+        raise GraspFileError(f"{path}: {what} exists and is read-only; remove it or name another")
+    probe = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(probe, "xb"):
+            pass
+        os.remove(probe)
+    except OSError as err:
+        raise GraspFileError(f"{path}: cannot write {what} in {folder} ({err.strerror})") from err
+
+
 def have_pyarrow() -> bool:
     return importlib.util.find_spec("pyarrow") is not None
 

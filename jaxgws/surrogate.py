@@ -9,7 +9,9 @@ contact values ``a_i(u)`` of :mod:`jaxgws.support` and ``m(u) = max_i a_i(u)`` d
 **Claim.** ``S = Q`` on force-closure grasps, and ``S = -dist(0, K) < 0`` otherwise, where
 ``K = conv(D_1 u ... u D_n)`` is the hull of the contacts' *base disks* in wrench space,
 ``D_i = {(f, lam r_i x f) : f = n_i + mu t, t . n_i = 0, |t| <= 1}``. The same holds for both
-norms (L-inf ``h = sum_i max(0, a_i)``, L1 ``h = max(0, m)``; for L1, ``s = m`` exactly).
+norms (L-inf ``h = sum_i max(0, a_i)``, L1 ``h = max(0, m)``; for L1, ``s = m`` exactly). Soft fingers
+(torsion ``gamma > 0``) change only ``D_i``, which then holds the torsional moments
+``lam tau n_i``, ``(t, tau / gamma)`` in the unit ball: the proof reads the same.
 
 *Proof.* ``a_i(u)`` is the support function of ``D_i`` (the largest ``u . w`` over the truncated
 cone is attained on its base circle), so ``m(u) = max_i a_i(u)`` is the support function
@@ -89,20 +91,24 @@ def _project_simplex(x: jax.Array) -> jax.Array:
 
 
 def support_points(u: jax.Array, grasp: Grasp) -> jax.Array:
-    """``(n, 6)`` wrench of each contact's base-disk point that attains ``a_i(u)`` (hard fingers).
+    """``(n, 6)`` wrench of each contact's base-disk point that attains ``a_i(u)``.
 
-    ``f_i = n_i + mu t_i`` with ``t_i`` the unit tangential part of ``v_i`` (the centre ``n_i``
-    where that part vanishes), wrench ``(f_i, lam r_i x f_i)``.
+    ``f_i = n_i + mu t_i`` and torsional moment ``gamma s_i`` with ``(t_i, s_i)`` the unit vector
+    along ``(mu v_t, gamma lam (u_t . n_i))`` (the centre ``n_i`` where it vanishes), wrench
+    ``(f_i, lam (r_i x f_i + gamma s_i n_i))``; hard fingers have ``gamma = 0``.
     """
     arms = grasp.torque_scale * (grasp.contacts - grasp.com)
     v = u[:3] + jnp.cross(u[3:], arms)
     vn = jnp.sum(v * grasp.normals, axis=-1)
     vt = v - vn[:, None] * grasp.normals
-    sq = jnp.sum(vt * vt, axis=-1, keepdims=True)
+    twist = grasp.torsion * grasp.torque_scale * (grasp.normals @ u[3:])
+    tangential = jnp.concatenate([grasp.mu * vt, twist[:, None]], axis=-1)
+    sq = jnp.sum(tangential * tangential, axis=-1, keepdims=True)
     ok = sq > 0
-    t = jnp.where(ok, vt / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-    f = grasp.normals + grasp.mu * t
-    return jnp.concatenate([f, jnp.cross(arms, f)], axis=-1)
+    t = jnp.where(ok, tangential / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    f = grasp.normals + grasp.mu * t[:, :3]
+    moment = grasp.torsion * grasp.torque_scale * t[:, 3:]
+    return jnp.concatenate([f, jnp.cross(arms, f) + moment * grasp.normals], axis=-1)
 
 
 def hull_weights(points: jax.Array, iters: int = 200) -> jax.Array:

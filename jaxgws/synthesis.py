@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxgws.grasp import NORMS, Grasp, check_option
+from jaxgws.grasp import CONTACT_MODELS, NORMS, Grasp, check_option
 from jaxgws.quality import SolverOptions, ferrari_canny, solve_direction
 from jaxgws.surface import SurfaceArrays, face_normal, interpolated_normal, project, surface_arrays
 from jaxgws.surrogate import (
@@ -99,6 +99,7 @@ class _Config(NamedTuple):
     reseed_starts: int
     reseed_iters: int
     exact_every: int
+    soft: bool  # soft fingers (torsional friction)
 
 
 class _Params(NamedTuple):
@@ -107,6 +108,7 @@ class _Params(NamedTuple):
     com: jax.Array
     mu: jax.Array
     torque_scale: jax.Array
+    torsion: jax.Array
     min_distance: jax.Array
     region_a: jax.Array
     region_b: jax.Array
@@ -136,7 +138,7 @@ def _grasp(contacts: jax.Array, normals: jax.Array, prm: _Params) -> Grasp:
         prm.com.astype(dtype),
         prm.mu.astype(dtype),
         prm.torque_scale.astype(dtype),
-        jnp.zeros((), dtype),
+        prm.torsion.astype(dtype),
     )
 
 
@@ -261,7 +263,7 @@ def _inject_exact(tstate: TrackState, contacts, faces, surf, prm, cfg) -> TrackS
     normals = _normals_of(contacts, faces, surf, cfg.normals)
     g = jax.tree_util.tree_map(jax.lax.stop_gradient, _grasp(contacts, normals, prm))
     options = _LIGHT_SOLVER
-    u = solve_direction(g, cfg.norm, False, options)
+    u = solve_direction(g, cfg.norm, cfg.soft, options)
     tau = torque_weight(g)
     values = jax.vmap(lambda z: surrogate_value(to_direction(z, tau), g, cfg.norm))(tstate.z)
     worst = jnp.argmax(values)
@@ -443,6 +445,8 @@ def optimize(
     lr: float | None = None,
     seed: int = 0,
     torque_scale: float = 1.0,
+    contact_model: str = "hard",
+    torsion: float = 0.0,
     min_distance: float = 0.0,
     region: tuple[Any, Any] | None = None,
     penalty_weight: float = 2.0,
@@ -466,6 +470,8 @@ def optimize(
       n_contacts: contacts per grasp (>= 2).
       batch, steps: grasps optimised in parallel and optimisation steps.
       mu, norm, torque_scale: friction coefficient, ``"linf"`` or ``"l1"``, torque scale (1/m).
+      contact_model, torsion: ``"hard"`` or ``"soft"`` fingers, and the torsional coefficient
+        gamma (m) of soft ones (as in :func:`jaxgws.quality.quality`).
       optimizer: an optax transformation applied to the (per-grasp normalised) loss gradient with
         respect to the ``(batch, n, 3)`` contact positions, its updates used as they are (m);
         default :func:`default_optimizer` scaled by ``lr``.
@@ -507,6 +513,11 @@ def optimize(
         mesh = load_mesh(mesh)
     norm = check_option("norm", norm, NORMS)
     normals = check_option("normals", normals, NORMAL_MODES)
+    soft = check_option("contact_model", contact_model, CONTACT_MODELS) == "soft"
+    if not torsion >= 0 or not np.isfinite(torsion):
+        raise ValueError(f"torsion must be finite and >= 0, got {torsion!r}")
+    if not soft and torsion != 0:
+        raise ValueError("torsion is used by contact_model='soft' only; set contact_model='soft'")
     for name, val, low in (
         ("n_contacts", n_contacts, 2),
         ("batch", batch, 1),
@@ -563,6 +574,7 @@ def optimize(
         com=jnp.asarray(mesh.com, dtype),
         mu=jnp.asarray(mu, dtype),
         torque_scale=jnp.asarray(torque_scale, dtype),
+        torsion=jnp.asarray(torsion, dtype),
         min_distance=jnp.asarray(min_distance, dtype),
         region_a=jnp.asarray(ra, dtype),
         region_b=jnp.asarray(rb, dtype),
@@ -582,6 +594,8 @@ def optimize(
         reseed_starts=int(reseed_starts),
         reseed_iters=40,
         exact_every=int(exact_every),
+        # Static only for the exact injection; elsewhere the traced torsion carries the model.
+        soft=soft and int(exact_every) > 0,
     )
 
     key = jax.random.PRNGKey(seed)
@@ -617,7 +631,14 @@ def optimize(
     if exact:
         q = np.asarray(
             ferrari_canny(
-                c_np, n_np, np.asarray(mesh.com), mu=mu, norm=norm, torque_scale=torque_scale
+                c_np,
+                n_np,
+                np.asarray(mesh.com),
+                mu=mu,
+                norm=norm,
+                torque_scale=torque_scale,
+                contact_model=contact_model,
+                torsion=torsion,
             )
         )
     else:
