@@ -295,7 +295,8 @@ def check_writable(path: str, what: str = "the output") -> None:
     if not os.path.isdir(folder):
         why = "is not a folder" if os.path.exists(folder) else "does not exist"
         raise GraspFileError(f"{path}: the folder of {what}, {folder}, {why}")
-    if os.path.exists(path) and not os.access(path, os.W_OK):
+    # No write bit counts even for root, who could replace it: the user protected that file.
+    if os.path.exists(path) and (not os.access(path, os.W_OK) or not os.stat(path).st_mode & 0o222):
         raise GraspFileError(f"{path}: {what} exists and is read-only; remove it or name another")
     probe = f"{path}.tmp{os.getpid()}"
     try:

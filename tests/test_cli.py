@@ -243,3 +243,119 @@ def test_grasp_file_errors_are_value_errors_naming_the_line(tmp_path):
         grasp_files.read_grasps(str(bad))
     with pytest.raises(grasp_files.GraspFileError, match="no such file"):
         grasp_files.read_grasps(str(tmp_path / "missing.npz"))
+
+
+def _one_line_error(capsys, argv):
+    code = cli.main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_user_errors_stop_before_any_work(tmp_path, banana, grasps, capsys, monkeypatch):
+    src = tmp_path / "g.npz"
+    np.savez(src, contacts=grasps.contacts, normals=grasps.normals, com=banana.com, mu=MU)
+    (tmp_path / "taken.npz").mkdir()
+    (tmp_path / "plain").write_text("a file, not a folder")
+    ro = tmp_path / "ro.npz"
+    ro.write_text("old results")
+    ro.chmod(0o444)
+    before = sorted(p.name for p in tmp_path.iterdir())
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started before the options were checked")
+
+    monkeypatch.setattr(cli, "read_grasps", no_work)
+    monkeypatch.setattr("jaxgws.mesh.load_mesh", no_work)
+    score = ["score", src, "--quiet"]
+    r = tmp_path / "r.npz"
+    cases = [
+        ("taken.npz: the output is a folder", [*score, "-o", tmp_path / "taken.npz"]),
+        ("does not exist", [*score, "-o", tmp_path / "missing" / "r.npz"]),
+        ("is not a folder", [*score, "-o", tmp_path / "plain" / "r.npz"]),
+        ("exists and is read-only", [*score, "-o", ro]),
+        ("the folder of --timings-json", [*score, "-o", r, "--timings-json", tmp_path / "no" / "t"]),
+        ("t.json: --timings-json is a folder", [*score, "-o", r, "--timings-json", tmp_path]),
+        ("--com must be a finite number, got nan", [*score, "-o", r, "--com", "nan", 0, 0]),
+        ("--mu must be a finite number", [*score, "-o", r, "--mu", "inf"]),
+        ("--torsion is for soft fingers", [*score, "-o", r, "--torsion", 0.01]),
+        ("needs --torsion", [*score, "-o", r, "--contact-model", "soft"]),
+        ("--torsion must be >= 0", [*score, "-o", r, "--contact-model", "soft", "--torsion", -1]),
+        ("--method qhull scores hard fingers only",
+         [*score, "-o", r, "--method", "qhull", "--contact-model", "soft", "--torsion", 0.01]),
+        ("--torque-scale must be a finite number", [*score, "-o", r, "--torque-scale", "inf"]),
+        ("taken.npz: the output is a folder",
+         ["sample", "--mesh", "011_banana", "-o", tmp_path / "taken.npz"]),
+        ("--mu must be a finite number", ["sample", "--mesh", "011_banana", "--mu", "nan", "-o", r]),
+    ]  # fmt: skip
+    cases[5] = ("--timings-json is a folder", cases[5][1])
+    if os.geteuid() != 0:  # root writes into read-only folders
+        locked = tmp_path / "locked"
+        locked.mkdir()
+        locked.chmod(0o555)
+        cases.append(("cannot write the output", [*score, "-o", locked / "r.npz"]))
+    for message, argv in cases:
+        assert message in _one_line_error(capsys, argv)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "locked") == before
+    assert ro.read_text() == "old results"
+
+
+def test_interrupted_first_chunk_leaves_nothing_that_blocks_a_rerun(
+    tmp_path, banana, grasps, monkeypatch
+):
+    src = tmp_path / "g.npz"
+    np.savez(src, contacts=grasps.contacts, normals=grasps.normals, com=banana.com, mu=MU)
+    out = tmp_path / "r.npz"
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    def stand_in(contacts, *args, **kwargs):  # the solver is not what this test is about
+        return np.full(len(contacts), 0.5), np.ones(len(contacts), bool)
+
+    monkeypatch.setattr(cli, "make_scorer", lambda *a: interrupted)
+    assert cli.main(["score", str(src), "-o", str(out), "--quiet"]) == 130
+    assert not (tmp_path / "r.npz.partial").exists()  # no chunk finished: nothing to resume
+    monkeypatch.setattr(cli, "make_scorer", lambda *a: stand_in)
+    assert cli.main(["score", str(src), "-o", str(out), "--quiet"]) == 0
+    assert out.exists() and not (tmp_path / "r.npz.partial").exists()
+
+
+def test_damaged_chunks_are_recomputed(tmp_path, banana, grasps, expected):
+    src = tmp_path / "g.npz"
+    np.savez(src, contacts=grasps.contacts, normals=grasps.normals, com=banana.com, mu=MU)
+    out = tmp_path / "r.npz"
+    args = ["score", str(src), "--chunk", "12", "-o", str(out), "--quiet"]
+    assert cli.main(args + ["--stop-after-chunks", "1"]) == 3
+    partial = tmp_path / "r.npz.partial"
+    first, second = partial / "chunk_000000.npz", partial / "chunk_000001.npz"
+    # Chunk 1: a valid chunk of this run, but of another position.
+    second.write_bytes(first.read_bytes())
+    # Chunk 0: a valid file whose values were changed (its checksum no longer matches).
+    with np.load(first) as d:
+        kept = {k: d[k] for k in d.files}
+    kept["q"] = kept["q"] + 1.0
+    np.savez(first, **kept)
+    timings = tmp_path / "t.json"
+    assert cli.main(args + ["--resume", "--timings-json", str(timings)]) == 0
+    assert json.loads(timings.read_text())["computed_chunks"] == 2  # neither was trusted
+    with np.load(out) as d:
+        _check_close(d["q"], d["force_closure"], expected)
+
+
+def test_score_soft_fingers(tmp_path, banana, grasps):
+    from jaxgws.quality import quality
+
+    src = tmp_path / "g.npz"
+    np.savez(src, contacts=grasps.contacts, normals=grasps.normals, com=banana.com, mu=MU)
+    out = tmp_path / "r.npz"
+    argv = ["score", str(src), "-o", str(out), "--quiet", "--contact-model", "soft"]
+    assert cli.main(argv + ["--torsion", "0.01"]) == 0
+    want = quality(
+        grasps.contacts, grasps.normals, banana.com, mu=MU, contact_model="soft", torsion=0.01
+    )
+    with np.load(out) as d:
+        assert str(d["contact_model"]) == "soft" and float(d["torsion"]) == 0.01
+        np.testing.assert_allclose(d["q"], np.asarray(want.q), rtol=1e-9, atol=1e-15)
+        np.testing.assert_array_equal(d["force_closure"], np.asarray(want.force_closure))
