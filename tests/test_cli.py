@@ -276,7 +276,7 @@ def test_user_errors_stop_before_any_work(tmp_path, banana, grasps, capsys, monk
         ("is not a folder", [*score, "-o", tmp_path / "plain" / "r.npz"]),
         ("exists and is read-only", [*score, "-o", ro]),
         ("the folder of --timings-json", [*score, "-o", r, "--timings-json", tmp_path / "no" / "t"]),
-        ("t.json: --timings-json is a folder", [*score, "-o", r, "--timings-json", tmp_path]),
+        ("--timings-json is a folder", [*score, "-o", r, "--timings-json", tmp_path]),
         ("--com must be a finite number, got nan", [*score, "-o", r, "--com", "nan", 0, 0]),
         ("--mu must be a finite number", [*score, "-o", r, "--mu", "inf"]),
         ("--torsion is for soft fingers", [*score, "-o", r, "--torsion", 0.01]),
@@ -288,8 +288,11 @@ def test_user_errors_stop_before_any_work(tmp_path, banana, grasps, capsys, monk
         ("taken.npz: the output is a folder",
          ["sample", "--mesh", "011_banana", "-o", tmp_path / "taken.npz"]),
         ("--mu must be a finite number", ["sample", "--mesh", "011_banana", "--mu", "nan", "-o", r]),
+        ("needs --torsion", ["synth", "--mesh", "011_banana", "--contact-model", "soft", "-o", r]),
+        ("--lr must be > 0", ["synth", "--mesh", "011_banana", "--lr", 0, "-o", r]),
+        ("taken.npz: the output is a folder",
+         ["synth", "--mesh", "011_banana", "-o", tmp_path / "taken.npz"]),
     ]  # fmt: skip
-    cases[5] = ("--timings-json is a folder", cases[5][1])
     if os.geteuid() != 0:  # root writes into read-only folders
         locked = tmp_path / "locked"
         locked.mkdir()
