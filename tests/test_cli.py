@@ -4,6 +4,7 @@ Subprocesses cost a JAX import and a compilation each, so only the round trips u
 handling and resuming call :func:`jaxgws.cli.main` in this process.
 """
 
+import importlib
 import json
 import os
 import pathlib
@@ -347,18 +348,23 @@ def test_damaged_chunks_are_recomputed(tmp_path, banana, grasps, expected):
         _check_close(d["q"], d["force_closure"], expected)
 
 
-def test_score_soft_fingers(tmp_path, banana, grasps):
-    from jaxgws.quality import quality
+def test_score_soft_fingers(tmp_path, banana, grasps, monkeypatch):
+    """--contact-model/--torsion reach the solver and the output (the soft solver: test_quality)."""
+    solver = importlib.import_module("jaxgws.quality")  # the module (jaxgws.quality is a function)
+    seen = {}
 
+    def recording(contacts, normals, com, **kwargs):
+        seen.update(kwargs)
+        k = len(contacts)
+        return solver.QualityResult(np.full(k, 0.25), np.zeros((k, 6)), np.ones(k, bool))
+
+    monkeypatch.setattr(solver, "quality", recording)
     src = tmp_path / "g.npz"
     np.savez(src, contacts=grasps.contacts, normals=grasps.normals, com=banana.com, mu=MU)
     out = tmp_path / "r.npz"
     argv = ["score", str(src), "-o", str(out), "--quiet", "--contact-model", "soft"]
     assert cli.main(argv + ["--torsion", "0.01"]) == 0
-    want = quality(
-        grasps.contacts, grasps.normals, banana.com, mu=MU, contact_model="soft", torsion=0.01
-    )
+    assert seen["contact_model"] == "soft" and seen["torsion"] == 0.01
     with np.load(out) as d:
         assert str(d["contact_model"]) == "soft" and float(d["torsion"]) == 0.01
-        np.testing.assert_allclose(d["q"], np.asarray(want.q), rtol=1e-9, atol=1e-15)
-        np.testing.assert_array_equal(d["force_closure"], np.asarray(want.force_closure))
+        np.testing.assert_array_equal(d["q"], 0.25)
