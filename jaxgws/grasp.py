@@ -81,7 +81,11 @@ _HALF = (jnp.float16, jnp.bfloat16)
 def _as_float_array(name: str, x: ArrayLike) -> jax.Array:
     if isinstance(x, (str, bytes)) or x is None:
         raise TypeError(f"{name} must be a numeric array, got {type(x).__name__}")
-    if isinstance(x, (list, tuple)):
+    if isinstance(x, (list, tuple)) and any(
+        isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x)
+    ):
+        x = jnp.stack([jnp.asarray(v) for v in x])  # traced entries (a list built under jit)
+    elif isinstance(x, (list, tuple)):
         kind = type(x).__name__
         # Nested sequences of numbers, as NumPy reads them (ragged or non-numeric ones fail here).
         try:

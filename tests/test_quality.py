@@ -402,6 +402,11 @@ def test_lists_and_tuples_accepted():
     got = ferrari_canny(c, n, (0, 0, 0), mu=0.3, torque_scale=[1.0])
     assert got.dtype == jnp.float64 and float(want) > 0
     np.testing.assert_allclose(np.asarray(got), [float(want)], rtol=1e-12)
+    # A list of traced rows (built inside jit) is stacked as it is.
+    from jaxgws.grasp import make_grasp
+
+    rows = jax.jit(lambda p: make_grasp([p, -p, p[::-1]], n, (0, 0, 0), mu=0.3).contacts)
+    np.testing.assert_array_equal(np.asarray(rows(jnp.asarray(c[0]))), [c[0], c[1], c[0][::-1]])
     with pytest.raises(TypeError, match="contacts must be a numeric array, got a ragged list"):
         ferrari_canny([[0.0, 0.0], [1.0]], n, (0, 0, 0), mu=0.3)
 
