@@ -99,7 +99,7 @@ class _Config(NamedTuple):
     reseed_starts: int
     reseed_iters: int
     exact_every: int
-    soft: bool  # soft fingers (torsional friction)
+    soft: bool = False  # soft fingers (torsional friction), for the exact injection
 
 
 class _Params(NamedTuple):
@@ -108,12 +108,12 @@ class _Params(NamedTuple):
     com: jax.Array
     mu: jax.Array
     torque_scale: jax.Array
-    torsion: jax.Array
     min_distance: jax.Array
     region_a: jax.Array
     region_b: jax.Array
     max_step: jax.Array
     lr: jax.Array
+    torsion: jax.Array | float = 0.0  # of soft fingers (m); 0 for hard ones
 
 
 class _State(NamedTuple):
@@ -138,7 +138,7 @@ def _grasp(contacts: jax.Array, normals: jax.Array, prm: _Params) -> Grasp:
         prm.com.astype(dtype),
         prm.mu.astype(dtype),
         prm.torque_scale.astype(dtype),
-        prm.torsion.astype(dtype),
+        jnp.asarray(prm.torsion, dtype),
     )
 
 
@@ -574,12 +574,12 @@ def optimize(
         com=jnp.asarray(mesh.com, dtype),
         mu=jnp.asarray(mu, dtype),
         torque_scale=jnp.asarray(torque_scale, dtype),
-        torsion=jnp.asarray(torsion, dtype),
         min_distance=jnp.asarray(min_distance, dtype),
         region_a=jnp.asarray(ra, dtype),
         region_b=jnp.asarray(rb, dtype),
         max_step=surf.edge.astype(dtype),
         lr=jnp.asarray(scale, dtype),
+        torsion=jnp.asarray(torsion, dtype),
     )
     cfg = _Config(
         norm=norm,
