@@ -197,3 +197,22 @@ def test_restarts_leave_the_run_alone_until_the_restart(sphere):
     kept = np.argsort(on.q_history[19], kind="stable")[2:]
     np.testing.assert_allclose(on.q_history[20][kept], off.q_history[20][kept], rtol=1e-9)
     assert not np.allclose(on.q_history[20], off.q_history[20])
+
+
+def test_soft_fingers_are_optimised(sphere, sphere_run):
+    """The loop climbs the soft surrogate: it tracks the certified soft Q, above the hard Q."""
+    from jaxgws.quality import ferrari_canny
+
+    gamma = 0.02
+    kw = dict(batch=BATCH, steps=STEPS, seed=0, contact_model="soft", torsion=gamma, exact=False)
+    r = optimize(sphere, 3, **kw, **LIGHT)  # exact=False: the soft solver is tested elsewhere
+    assert np.mean(r.surrogate > 0) >= 0.5
+    top = int(np.argmax(r.surrogate))
+    # A loose bracket: the soft reference is slow (seconds per grasp) at tight tolerances.
+    cert = certified_q(r.contacts[top], r.normals[top], sphere.com, mu=0.3, torsion=gamma, tol=1e-2)
+    # The surrogate is an upper bound from a multistart descent (light settings: within a few %).
+    assert cert.lower * (1 - 1e-9) <= r.surrogate[top] <= 1.05 * cert.upper
+    hard = np.asarray(ferrari_canny(r.contacts, r.normals, sphere.com, mu=0.3))
+    assert hard[top] < 0.95 * cert.lower
+    with pytest.raises(ValueError, match="contact_model"):
+        optimize(sphere, 3, batch=2, steps=2, torsion=gamma)
