@@ -22,6 +22,11 @@ Per object:
   descent for grasps a seed certifies as Q = 0) and on ``--batch`` FC grasps only (the pool's FC
   grasps repeated), after compilation:
   median of ``--repeats`` timings; compile time = first call minus that median.
+- the same two batches through ``jax.jit(ferrari_canny)`` and
+  ``jax.jit(jax.value_and_grad(sum of ferrari_canny))`` (the CPU compile options passed on CPU), as
+  a gradient-based synthesis loop runs the solver, and the largest relative difference of the jit
+  results to the eager ones (``--no-jit`` skips them).
+- ``--device``: the JAX platform (``cpu``, ``gpu``, ...; default JAX's); the references run on CPU.
 - per-grasp time ratios (exact solver on the FC-only batch): certified (median over the accuracy grasps) and Qhull-8 L-inf
   (``reference.qhull_q``, median over ``--qhull-grasps`` of the accuracy grasps) against the exact
   solver's batched per-grasp time.
@@ -58,6 +63,7 @@ from jaxgws import reference  # noqa: E402
 from jaxgws.mesh import load_mesh  # noqa: E402
 from jaxgws.quality import ferrari_canny  # noqa: E402
 from jaxgws.sampling import sample_grasps  # noqa: E402
+from jaxgws.xla_options import options_for  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "benchmarks" / "results" / "exact_q.md"
@@ -88,6 +94,10 @@ def parse(argv):
     p.add_argument(
         "--cpu-devices", type=int, default=len(os.sched_getaffinity(0)), help="default: cores"
     )
+    p.add_argument(
+        "--device", default="", help="JAX platform to run on (cpu, gpu, ...; default: JAX's)"
+    )
+    p.add_argument("--no-jit", action="store_true", help="skip the jit / value_and_grad rows")
     p.add_argument("--quick", action="store_true", help="small sizes for a smoke run")
     p.add_argument("--out", default=str(OUT), help="Markdown result file")
     p.add_argument("--note", default="", help="free text added to the result file")
@@ -145,17 +155,46 @@ def exact(contacts, normals, com, dtype, devices=None):
     return np.asarray(jax.block_until_ready(q)).astype(np.float64)
 
 
-def throughput(contacts, normals, com, dtype, repeats, devices=None):
-    """(first-call seconds, median seconds, q) of one batched call."""
+def throughput(contacts, normals, com, dtype, repeats, devices=None, call=None):
+    """(first-call seconds, median seconds, q) of one batched call (``call``: another function
+    of ``(contacts, normals, com, dtype)`` returning Q as a NumPy array)."""
+    call = (lambda *a: exact(*a, devices)) if call is None else call
     t0 = time.perf_counter()
-    q = exact(contacts, normals, com, dtype, devices)
+    q = call(contacts, normals, com, dtype)
     first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        exact(contacts, normals, com, dtype, devices)
+        call(contacts, normals, com, dtype)
         times.append(time.perf_counter() - t0)
     return first, float(np.median(times)), q
+
+
+def _q_sum(contacts, normals, com):
+    return ferrari_canny(contacts, normals, com, mu=MU, torque_scale=TORQUE_SCALE).sum()
+
+
+def traced_calls() -> dict:
+    """The two ways a user jits the solver: ``jit(ferrari_canny)`` and
+    ``jit(value_and_grad(sum of ferrari_canny))`` (with the solver's compile options on CPU)."""
+    options = options_for(jax.default_backend())
+    q = jax.jit(
+        lambda c, n, com: ferrari_canny(c, n, com, mu=MU, torque_scale=TORQUE_SCALE),
+        compiler_options=options,
+    )
+    value_and_grad = jax.jit(jax.value_and_grad(_q_sum, argnums=(0, 1)), compiler_options=options)
+
+    def run_q(contacts, normals, com, dtype):
+        args = (jnp.asarray(x, dtype) for x in (contacts, normals, com))
+        return np.asarray(jax.block_until_ready(q(*args))).astype(np.float64)
+
+    def run_value_and_grad(contacts, normals, com, dtype):
+        args = (jnp.asarray(x, dtype) for x in (contacts, normals, com))
+        value, grads = jax.block_until_ready(value_and_grad(*args))
+        assert all(np.all(np.isfinite(np.asarray(g))) for g in grads), "non-finite gradient"
+        return np.asarray(value)
+
+    return {"jit": run_q, "jit_vg": run_value_and_grad}
 
 
 def _certify_one(contacts, normals, com):
@@ -240,6 +279,17 @@ def run_object(name, args, failures, worker):
     if len(jax.local_devices()) > 1:
         res["rate_1"] = args.batch / throughput(*sample, jnp.float64, args.repeats, one)[1]
         print(f"  on one device: {res['rate_1']:.0f} grasps/s", flush=True)
+    calls = {} if args.no_jit else traced_calls()
+    for key, call in calls.items():
+        f_j, m_j, q_j = throughput(*sample, jnp.float64, args.repeats, call=call)
+        res[f"rate_{key}"], res[f"first_{key}"], res[f"median_{key}"] = args.batch / m_j, f_j, m_j
+        if key == "jit":
+            res["jit_rel"] = float(np.max(np.abs(q_j - q) / np.where(q > 0, q, 1.0)))
+        print(
+            f"  {key}: {res[f'rate_{key}']:.0f} grasps/s, first call {f_j:.1f} s"
+            + (f", max rel. difference to eager {res['jit_rel']:.1e}" if key == "jit" else ""),
+            flush=True,
+        )
     if args.float32:
         f32 = throughput(g.contacts, g.normals, com, jnp.float32, args.repeats)
         res["f32_first"], res["f32_median"] = f32[0], f32[1]
@@ -283,6 +333,16 @@ def run_object(name, args, failures, worker):
         if len(jax.local_devices()) > 1:
             res["rate_fc_1"] = args.batch / throughput(*fc, jnp.float64, args.repeats, one)[1]
             print(f"  on one device: {res['rate_fc_1']:.0f} grasps/s", flush=True)
+        q_fc = exact(*fc, jnp.float64)
+        for key, call in calls.items():
+            m_j = throughput(*fc, jnp.float64, args.repeats, call=call)[1]
+            res[f"rate_fc_{key}"] = args.batch / m_j
+            line = f"  {key}: {res[f'rate_fc_{key}']:.0f} grasps/s"
+            if key == "jit":
+                q_j = call(*fc, jnp.float64)
+                res["jit_rel_fc"] = float(np.max(np.abs(q_j - q_fc) / q_fc))
+                line += f", max rel. difference to eager {res['jit_rel_fc']:.1e}"
+            print(line, flush=True)
     else:
         res["rate_fc"], res["median_fc"] = np.nan, np.nan
 
@@ -446,7 +506,8 @@ def table(results, args, info) -> str:
         )
     row("exact Q > 0 but certified 0 (false FC)", [str(r["false_fc"]) for r in results])
     row("exact Q = 0 but certified FC (missed FC)", [str(r["missed_fc"]) for r in results])
-    devices = f"{info['devices']} CPU device{'s' if info['devices'] > 1 else ''}"
+    kind = info["backend"].upper()
+    devices = f"{info['devices']} {kind} device{'s' if info['devices'] > 1 else ''}"
     row(
         f"float64 throughput, batch {args.batch} sampled candidates, {devices} (grasps/s)",
         [f"{r['rate']:.0f}" for r in results],
@@ -459,6 +520,24 @@ def table(results, args, info) -> str:
         row(
             "float64 throughput on one device, sampled / FC only (grasps/s)",
             [f"{r['rate_1']:.0f} / {fmt(r.get('rate_fc_1', np.nan), '.0f')}" for r in results],
+        )
+    for key, label in (("jit", "jax.jit(ferrari_canny)"), ("jit_vg", "jit(value_and_grad)")):
+        if f"rate_{key}" in results[0]:
+            row(
+                f"float64 throughput of {label}, sampled / FC only (grasps/s)",
+                [
+                    f"{r[f'rate_{key}']:.0f} / {fmt(r.get(f'rate_fc_{key}', np.nan), '.0f')}"
+                    for r in results
+                ],
+            )
+            row(
+                f"{label}: compile time ≈ first - median (s)",
+                [f"{r[f'first_{key}'] - r[f'median_{key}']:.1f}" for r in results],
+            )
+    if "jit_rel" in results[0]:
+        row(
+            "jit vs eager Q, max rel. difference, sampled / FC only",
+            [f"{fmt(r['jit_rel'])} / {fmt(r.get('jit_rel_fc', np.nan))}" for r in results],
         )
     row(
         "float64 batch time median / first call (s)",
@@ -547,7 +626,9 @@ def save(results, args, info, failures, final):
 
 def main(argv=None):
     args = parse(sys.argv[1:] if argv is None else argv)
-    # Before anything runs JAX: the device count is fixed once a backend starts.
+    # Before anything runs JAX: the platform and device count are fixed once a backend starts.
+    if args.device:
+        jax.config.update("jax_platforms", args.device)
     jax.config.update("jax_num_cpu_devices", args.cpu_devices)
     info = machine()
     print(

@@ -10,6 +10,10 @@ For each object (banana 3 contacts, power drill 4, bleach cleanser 5; mu = 0.3, 
   exactly costs less than the optimisation; earlier runs screened with the surrogate and re-scored
   only its top ``batch``, which missed the best samples where the screen overestimates Q.)
 
+- **exact gradient**: what the exact Q with its gradient costs per step on the synthesis batch
+  (``jit(value_and_grad)`` of the summed ``ferrari_canny`` of ``batch`` uniform random grasps),
+  next to the time per optimisation step.
+
 Targets: >= 90% of optimised grasps end force closure, and the median optimised Q exceeds the best
 sampled Q. Run: ``python benchmarks/synthesis.py [--batch 256 --steps 300 --objects ...]``.
 Writes ``benchmarks/results/synthesis.json``.
@@ -26,12 +30,14 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxgws.mesh import load_mesh  # noqa: E402
 from jaxgws.quality import ferrari_canny  # noqa: E402
 from jaxgws.sampling import sample_grasps  # noqa: E402
 from jaxgws.synthesis import optimize  # noqa: E402
+from jaxgws.xla_options import options_for  # noqa: E402
 
 OBJECTS = {"011_banana": 3, "035_power_drill": 4, "021_bleach_cleanser": 5}
 MU = 0.3
@@ -55,7 +61,14 @@ def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int, restarts: int
     )
     wall = time.perf_counter() - start
     first_chunk = marks[0][1] if marks else float("nan")
+    # Per step after the first chunk (which compiles).
+    step_s = (
+        (marks[-1][1] - marks[0][1]) / (marks[-1][0] - marks[0][0])
+        if len(marks) > 1
+        else float("nan")
+    )
     return {
+        "step_ms_after_compile": 1e3 * step_s,
         "force_closure": float(res.force_closure.mean()),
         "median_q": float(np.median(res.q)),
         "median_q_force_closure": float(np.median(res.q[res.force_closure]))
@@ -89,6 +102,39 @@ def run_sampling(mesh, n: int, count: int, seed: int, chunk: int = 4096) -> dict
     }
 
 
+def run_exact_gradient(mesh, n: int, batch: int, seed: int, repeats: int = 5) -> dict:
+    """What the exact Q with its gradient costs per synthesis step: ``jit(value_and_grad)`` of
+    the summed exact Q of ``batch`` uniform random grasps (as the synthesis starts), with the
+    solver's compile options on CPU."""
+    s = sample_grasps(mesh, n, batch, method="uniform", seed=seed)
+    com = jnp.asarray(mesh.com)
+
+    def total(c, nn):
+        return ferrari_canny(c, nn, com, mu=MU).sum()
+
+    step = jax.jit(
+        jax.value_and_grad(total, argnums=(0, 1)),
+        compiler_options=options_for(jax.default_backend()),
+    )
+    c, nn = jnp.asarray(s.contacts), jnp.asarray(s.normals)
+    start = time.perf_counter()
+    jax.block_until_ready(step(c, nn))
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        _, grads = jax.block_until_ready(step(c, nn))
+        times.append(time.perf_counter() - start)
+    median = float(np.median(times))
+    return {
+        "batch": batch,
+        "step_ms": 1e3 * median,
+        "grasps_per_s": batch / median,
+        "compile_s": first - median,
+        "gradients_finite": bool(all(np.all(np.isfinite(np.asarray(g))) for g in grads)),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=256)
@@ -98,6 +144,9 @@ def main() -> None:
     ap.add_argument("--restarts", type=int, default=8, help="optimize(restarts=...), default 8")
     ap.add_argument("--no-sampling", action="store_true")
     ap.add_argument("--no-synthesis", action="store_true")
+    ap.add_argument(
+        "--no-exact-gradient", action="store_true", help="skip timing exact Q + gradient per step"
+    )
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     results = {"batch": args.batch, "steps": args.steps, "restarts": args.restarts, "mu": MU}
@@ -110,6 +159,8 @@ def main() -> None:
             row["synthesis"] = run_synthesis(
                 mesh, n, args.batch, args.steps, args.seed, args.restarts
             )
+        if not args.no_exact_gradient:
+            row["exact_gradient"] = run_exact_gradient(mesh, n, args.batch, args.seed + 2)
         if not args.no_sampling:
             row["sampling"] = run_sampling(mesh, n, args.batch * args.steps, args.seed + 1)
             if "synthesis" in row:

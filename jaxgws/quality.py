@@ -1,15 +1,20 @@
 """Exact Ferrari–Canny quality ``Q = min over ||u|| = 1 of h(u)``, batched and differentiable.
 
-The solver, for one grasp (vmapped over the batch):
+The solver, for one grasp:
 
 1. *Seeds* (:mod:`jaxgws.starts`): screws about every contact and about every pair of contacts,
    plus random directions, ranked by the exact support value.
 2. *Descent* (:mod:`jaxgws.descent`): preconditioned, smoothed Newton with continuation from the
-   best seeds in parallel.
+   best seeds in parallel; starts that join a better-seeded start's path are merged into it.
 3. *Polish* (:mod:`jaxgws.polish`): an active-set Newton solve of the optimality system that lands
-   on the kinked minimiser exactly. With concrete inputs the best descent result is polished with
-   one state tolerance after another until a polish lands on a KKT point; only the grasps where
-   none does run every polish (:func:`polish_schedule`). Traced inputs run every polish.
+   on the kinked minimiser exactly. The best descent result is polished with one state tolerance
+   after another until a polish lands on a KKT point; only the grasps where none does run every
+   polish (:func:`polish_schedule`).
+
+A batch runs as one program (:func:`_solve_rows`, on each device's share of the rows): the seeds
+are scored on every grasp, and the grasps a seed certifies as Q = 0 skip the rest; the descent and
+polish stages run over fixed chunks of the rows still open and stop after them. The same program
+runs eagerly (compiled once per batch size) and inlined into a caller's ``jit``/``grad``/``vmap``.
 
 Every candidate direction met on the way is scored with the exact support function and the lowest
 wins, so the returned ``q = h(u)`` is always an upper bound on the true Q, attained to rounding when
@@ -48,10 +53,9 @@ class SolverOptions(NamedTuple):
       random_starts: seeds kept from the best random directions.
       descent_starts: descents run from the best seeds (all pair screws are seeds too).
       descent: options of the smoothed Newton descent.
-      merge_at: descent steps after which the staged solve (concrete inputs) merges starts: a
-        start that lies within ``merge_distance`` (in preconditioned unit coordinates) of a
-        better-seeded start of its grasp is dropped, since from there on the two follow the same
-        path. Traced inputs descend every start to the end.
+      merge_at: descent steps after which the solver merges starts: a start that lies within
+        ``merge_distance`` (in preconditioned unit coordinates) of a better-seeded start of its
+        grasp is dropped, since from there on the two follow the same path.
       merge_distance: see ``merge_at``.
       polish_candidates: best descent results that are polished.
       polish_thresholds: state-detection tolerances tried for each polished candidate.
@@ -203,7 +207,7 @@ def polish_schedule(candidates: int, options: SolverOptions) -> tuple[tuple[int,
     contact-relative tolerances (``local``), the first from the best point so far, the second from
     the first's result: they land grasps at the boundary of force closure (tiny h, all contacts
     nearly hinged) on h = 0 exactly. The first rounds (candidate 0 with each threshold) are the
-    ones the staged solve runs until a KKT point.
+    ones the batched solver runs until a KKT point.
     """
     rounds = [(k, t, False) for k in range(candidates) for t in options.polish_thresholds]
     return (*rounds, (BEST, 0.01, True), (LAST, 0.01, True))
@@ -269,16 +273,7 @@ def _finish_one(grasp: Grasp, u: jax.Array, norm: str, soft: bool, options: Solv
     return jnp.where(closure, q, 0.0), u, closure
 
 
-def _quality_one(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
-    return _finish_one(grasp, solve_direction(grasp, norm, soft, options), norm, soft, options)
-
-
-def _quality_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
-    """The whole solve in one program (used when the inputs are traced: grad, jit, vmap)."""
-    return jax.vmap(lambda g: _quality_one(g, norm, soft, options))(grasp)
-
-
-def _seed_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+def _seed_chunk(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     """Seeds ``(b, k, 6)``, the best one ``(b, 6)`` and its exact value ``(b,)``, and the descents'
     starts ``(b, S, 6)`` (preconditioned)."""
 
@@ -294,441 +289,372 @@ def _seed_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
     return jax.vmap(one)(grasp)
 
 
-def _descent_batch(
-    grasp: Grasp,
-    y: jax.Array,
-    level: jax.Array,
-    span: jax.Array,
-    norm: str,
-    soft: bool,
-    options: SolverOptions,
-):
-    """Descent steps ``span[0, 0]`` to ``span[0, 1] - 1`` (``span``: ``(b, 2)``, all rows equal)
-    of one start ``y`` ``(b, 6)`` at continuation ``level`` ``(b,)`` per row (``grasp``: the
-    start's grasp, one row per start): the new ``y`` and ``level``."""
-    # One step range for the whole call: the loop's trip count stays a scalar.
-    start, stop = span[0, 0], span[0, 1]
-
-    def one(g: Grasp, y: jax.Array, level: jax.Array):
-        c, B = contact_matrices(g, soft=soft)
-        scale = _precondition(lever_arms(g))
-        return descend_steps(y, level, c, B, scale, norm, options.descent, start, stop - start)
-
-    return jax.vmap(one)(grasp, y, level)
-
-
-def _candidates_batch(
-    grasp: Grasp, seeds: jax.Array, y: jax.Array, norm: str, soft: bool, options: SolverOptions
-):
-    """Directions to polish ``(b, p, 6)``, best first, from the seeds and the descended ``y``
-    ``(b, S, 6)``, and the best's value ``(b,)``."""
-
-    def one(g: Grasp, s: jax.Array, y: jax.Array):
-        polish_from = pick_candidates(g, s, y, norm, soft, options)
-        c, B = contact_matrices(g, soft=soft)
-        return polish_from, _value_or_inf(polish_from[0], c, B, norm)
-
-    return jax.vmap(one)(grasp, seeds, y)
-
-
-def _polish_batch(
-    grasp: Grasp,
-    u0: jax.Array,
-    threshold: jax.Array,
-    local: jax.Array,
-    norm: str,
-    soft: bool,
-    options: SolverOptions,
-):
-    """One polish per grasp from ``u0`` ``(b, 6)`` with per-grasp ``threshold`` and ``local``
-    ``(b,)``: the direction, its value and whether it is a KKT point."""
-
-    def one(g: Grasp, u0: jax.Array, t: jax.Array, local: jax.Array):
-        c, B = contact_matrices(g, soft=soft)
-        u, kkt = polish_certified(u0, c, B, norm, t, options.polish_iterations, local)
-        return u, _value_or_inf(u, c, B, norm), kkt
-
-    return jax.vmap(one)(grasp, u0, threshold, local)
-
-
-def _value_batch(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
-    def one(g: Grasp, u: jax.Array) -> jax.Array:
-        c, B = contact_matrices(g, soft=soft)
-        return combine(matrix_values(u, c, B), norm)
-
-    return jax.vmap(one)(grasp, u)
-
-
-_STATIC = ("norm", "soft", "options")
-_STAGE_FUNCTIONS = {
-    "quality": (_quality_batch, _STATIC),
-    "seed": (_seed_batch, _STATIC),
-    "descent": (_descent_batch, _STATIC),
-    "candidates": (_candidates_batch, _STATIC),
-    "polish": (_polish_batch, _STATIC),
-    "value": (_value_batch, ("norm", "soft")),
-}
-
-
-@functools.cache
-def _program(stage: str, platform: str):
-    """The jitted program of ``stage`` with the solver's compile options for ``platform``."""
-    fn, static = _STAGE_FUNCTIONS[stage]
-    return jax.jit(fn, static_argnames=static, compiler_options=options_for(platform))
-
-
-# Grasps per device per chunk of the candidates and polish programs: each call loops over chunks
-# of its rows and skips those past its count of rows (``_chunked``). Measured against 256 (when each
-# call was one chunk): sampled batches up to 37% faster (banana), force-closure-only ones 7-12%
-# slower.
-REFINE_BLOCK = 128
-# Starts per device per descent chunk (one row per start). Measured on 4,096 force-closure drill
-# grasps on 2 CPU devices, each call one chunk: 3-4% faster than 1536, and faster than 6144.
-DESCENT_BLOCK = 3072
-# A piece with fewer starts than half a chunk runs in chunks this many times smaller: sampled
-# batches leave few open grasps (4,096 drill candidates: about 4,000 starts, 1,000 after merging).
-DESCENT_SHRINK = 8
-DESCENT_SMALL = max(DESCENT_BLOCK // DESCENT_SHRINK, 1)
-# Grasps per device per seed chunk. The seed scoring's intermediates (chunk, ~1300 directions, n)
-# then stay in cache: 4,096 drill grasps on 2 CPU devices took 113 ms at 128, 261 ms at 1024.
-SEED_BLOCK = 128
-# Rows per device per call, at most. Each call costs about 1 ms of host time on 2 CPU devices, on
-# the cores the devices compute on: 4,096 force-closure drill grasps took 103 calls of one chunk
-# each, 14 calls of up to this many rows (+5 % in alternating timings).
-CALL_ROWS = 1 << 15
+# Rows per chunk of each stage on one device. Seeds: the scoring's intermediates (chunk, ~1300
+# directions, n) then stay in cache. Descent: one row per start.
+SEED_CHUNK = 128
+DESCENT_CHUNK = 512
+REFINE_CHUNK = 128
 
 
 def _pow2(size: int) -> int:
     return 1 << max(size - 1, 0).bit_length()
 
 
-def _pad_rows(tree, size: int, padded: int | None = None):
-    """``tree`` with its leading axis padded (repeating rows) to ``padded`` or the next power of two.
-
-    Nearby batch sizes then share one compiled program (the CLI's last chunk, small test sets).
-    """
-    padded = _pow2(size) if padded is None else padded
-    if padded == size:  # no gather: under a caller's jit it would undo a batch sharding
-        return tree
-    index = np.arange(padded) % max(size, 1)
-    return jax.tree_util.tree_map(lambda x: x[index], tree)
+def _chunk(rows: int, chunk: int) -> int:
+    """The chunk size for ``rows`` rows: ``chunk``, or fewer for a short batch."""
+    return max(min(chunk, _pow2(rows)), 1)
 
 
-def _is_traced(grasp: Grasp) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(grasp))
+def _in_chunks(fn, arrays, chunk: int):
+    """``fn`` on every ``chunk`` rows of ``arrays`` in turn (``lax.map``): intermediates of one
+    chunk stay in cache. The rows must be a multiple of ``chunk`` (or fewer)."""
+    rows = jax.tree_util.tree_leaves(arrays)[0].shape[0]
+    if rows <= chunk:
+        return fn(arrays)
+    split = jax.tree_util.tree_map(
+        lambda x: x.reshape((rows // chunk, chunk) + x.shape[1:]), arrays
+    )
+    out = jax.lax.map(fn, split)
+    return jax.tree_util.tree_map(lambda y: y.reshape((rows,) + y.shape[2:]), out)
 
 
-def _chunked(fn, chunk: int):
-    """``run(count, *arrays)``: the row-wise batch function ``fn(*arrays)`` on ``chunk`` rows at a
-    time, skipping the chunks past the first ``count[0]`` rows (``count``: ``(r,)`` int32, all
-    equal; ``arrays``: ``r`` rows, a multiple of ``chunk`` or fewer).
+def _compact(mask: jax.Array, chunk: int) -> tuple[jax.Array, jax.Array]:
+    """The indices of the true rows of ``mask`` ``(r,)`` in order, then ``r`` up to a multiple of
+    ``chunk`` (out of range: gathers clip it, scatters drop it), and their count."""
+    r = mask.shape[0]
+    size = -(-r // chunk) * chunk
+    pos = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    slot = jnp.where(mask, pos, size)
+    index = jnp.full(size, r, jnp.int32).at[slot].set(jnp.arange(r, dtype=jnp.int32), mode="drop")
+    return index, pos[-1] + 1
 
-    One program then serves every count up to ``r``: the staged solver's rounds shrink as grasps
-    finish. Outputs of the rows past ``count`` are unspecified.
-    """
 
-    # Jitted (inlined into the caller's program) so that tracing the chunk's shapes and its loop
-    # body share one trace: tracing the polish twice cost 0.35 s of compilation.
-    one = jax.jit(fn)
+def _over_open(index: jax.Array, count: jax.Array, chunk: int, body, state):
+    """``state`` (a pytree of row arrays) after ``body(rows, part)`` on every chunk of the rows
+    ``index`` lists that holds one of its first ``count``, in order; the chunks after those are
+    skipped. ``rows``: ``(chunk,)`` row indices, ``part``: their rows of ``state``; ``body``
+    returns their new values. The listed rows are gathered once, chunks are updated in place and
+    written back once (rows past ``count`` are computed, on clipped indices, and dropped)."""
+    packed = _take(state, index)
 
-    def run(count: jax.Array, *arrays):
-        rows = jax.tree_util.tree_leaves(arrays)[0].shape[0]
-        if rows <= chunk:
-            return fn(*arrays)
-        split = jax.tree_util.tree_map(
-            lambda x: x.reshape((rows // chunk, chunk) + x.shape[1:]), arrays
+    def step(i, packed):
+        start = i * chunk
+        rows = jax.lax.dynamic_slice_in_dim(index, start, chunk)
+        part = jax.tree_util.tree_map(
+            lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk), packed
+        )
+        new = body(rows, part)
+        return jax.tree_util.tree_map(
+            lambda x, v: jax.lax.dynamic_update_slice_in_dim(x, v.astype(x.dtype), start, 0),
+            packed,
+            new,
         )
 
-        def part(i):
-            return one(*jax.tree_util.tree_map(lambda x: x[i], split))
-
-        outs = jax.tree_util.tree_map(
-            lambda s: jnp.zeros((rows // chunk,) + s.shape, s.dtype), jax.eval_shape(part, 0)
-        )
-
-        def body(i, outs):
-            return jax.tree_util.tree_map(lambda o, p: o.at[i].set(p), outs, part(i))
-
-        outs = jax.lax.fori_loop(0, (count[0] + chunk - 1) // chunk, body, outs)
-        return jax.tree_util.tree_map(lambda y: y.reshape((rows,) + y.shape[2:]), outs)
-
-    return run
+    packed = jax.lax.fori_loop(0, (count + chunk - 1) // chunk, step, packed)
+    return _put(state, index, packed)
 
 
-def _layout(count: int, share: int, parts: int) -> tuple[list[int], np.ndarray, np.ndarray]:
-    """How a call of ``count <= parts * share`` rows fills ``parts`` shares of ``share`` rows:
-    the rows per share (spread evenly, so that every device skips the same padding), the row
-    each slot takes (padding repeats its share's first row), and the slots holding the rows."""
+def _take(tree, rows: jax.Array):
+    """The ``rows`` of every leaf of ``tree`` (an index past the end reads the last row)."""
+    return jax.tree_util.tree_map(lambda x: jnp.take(x, rows, axis=0, mode="clip"), tree)
+
+
+def _put(tree, rows: jax.Array, values):
+    """``tree`` with ``values`` written at ``rows`` (indices past the end are dropped)."""
+    return jax.tree_util.tree_map(lambda x, v: x.at[rows].set(v, mode="drop"), tree, values)
+
+
+def merge_starts(y: jax.Array, kept: jax.Array, distance: float) -> jax.Array:
+    """``kept`` ``(b, S)`` less every start whose ``y`` ``(b, S, 6)`` lies within ``distance`` of
+    a kept start of its grasp ranked before it (starts are ranked by their seed's value)."""
+    y, kept = jnp.asarray(y), jnp.asarray(kept)
+    # The y are unit vectors: ||y_s - y_r||^2 = 2 - 2 y_s . y_r, products written as sums (XLA's
+    # CPU dot runs one library call per grasp).
+    near = 1.0 - jnp.sum(y[:, :, None, :] * y[:, None, :, :], axis=-1) < 0.5 * distance**2
+    for s in range(1, y.shape[1]):
+        drop = jnp.any(near[:, s, :s] & kept[:, :s], axis=1)
+        kept = kept.at[:, s].set(kept[:, s] & ~drop)
+    return kept
+
+
+def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The descent's pieces: first and end step ``(P,)`` of each and whether starts merge after it.
+
+    A piece ends where the float32 steps do, so that the pieces compose into :func:`descend`'s run.
+    """
+    steps = options.descent.iterations
+    merges = {min(max(k, 1), steps) for k in options.merge_at} - {steps}
+    coarse = min(max(options.descent.coarse_steps, 0), steps)
+    ends = sorted(merges | {coarse, steps} - {0})
+    firsts = [0, *ends[:-1]]
+    return (
+        np.asarray(firsts, np.int32),
+        np.asarray(ends, np.int32),
+        np.asarray([e in merges for e in ends]),
+    )
+
+
+def _descend_open(grasp: Grasp, y0: jax.Array, open_: jax.Array, norm: str, soft: bool, options):
+    """The descended starts ``(b, S, 6)`` of the open grasps (NaN rows: merged starts).
+
+    The descents run one row per start, on the starts still kept, in pieces that end at the steps
+    of ``merge_at``; after each, :func:`merge_starts` drops the starts that have joined the path
+    of a better-seeded start of their grasp. Each piece runs the chunks of kept starts only.
+    """
+    b, count, _ = y0.shape
+    chunk = _chunk(b * count, DESCENT_CHUNK)
+    firsts, ends, merging = (jnp.asarray(x) for x in _pieces(options))
+
+    def piece(k, state):
+        y, level, kept = state
+        first, steps = firsts[k], ends[k] - firsts[k]
+        index, rows_kept = _compact(kept.reshape(-1), chunk)
+
+        def run(rows, part):
+            def one(g: Grasp, y: jax.Array, level: jax.Array):
+                c, B = contact_matrices(g, soft=soft)
+                scale = _precondition(lever_arms(g))
+                return descend_steps(y, level, c, B, scale, norm, options.descent, first, steps)
+
+            return jax.vmap(one)(_take(grasp, rows // count), *part)
+
+        flat = (y.reshape(-1, 6), level.reshape(-1))
+        y, level = _over_open(index, rows_kept, chunk, run, flat)
+        y, level = y.reshape(b, count, 6), level.reshape(b, count)
+        kept = jnp.where(merging[k], merge_starts(y, kept, options.merge_distance), kept)
+        return y, level, kept
+
+    kept = jnp.broadcast_to(open_[:, None], (b, count))
+    state = (y0, jnp.zeros((b, count), y0.dtype), kept)
+    y, _, kept = jax.lax.fori_loop(0, firsts.shape[0], piece, state)
+    return jnp.where(kept[..., None], y, jnp.nan)
+
+
+def _polish_open(grasp, polish_from, value, open_, norm: str, soft: bool, options):
+    """The best direction ``(b, 6)`` of every open grasp, polishing only while it pays.
+
+    The best descent result is polished with each threshold in turn until a polish lands on a KKT
+    point; only the grasps where none does run the rest of :func:`polish_schedule` (up to about
+    20% of force-closure grasps on the YCB pools): 1.4-3.2 polishes per grasp instead of 11. On
+    up to 512 force-closure grasps per object (L-inf, L1, lam = 10, soft fingers), Q stays within
+    1.2e-8 relative of running every polish on every grasp. Each round runs the chunks of the
+    grasps it polishes only, in schedule order.
+    """
+    b = polish_from.shape[0]
+    chunk = _chunk(b, REFINE_CHUNK)
+    schedule = polish_schedule(polish_from.shape[1], options)
+    first = len(options.polish_thresholds)  # candidate 0 with every threshold
+    source, threshold, local = (np.asarray(x) for x in zip(*schedule, strict=True))
+    source, local = jnp.asarray(source, jnp.int32), jnp.asarray(local)
+    threshold = jnp.asarray(threshold, polish_from.dtype)
+
+    def round_(k, state):
+        index, pending = _compact(state[3], chunk)
+
+        def run(rows, part):
+            b_, v_, l_, _ = part
+            g, from_ = _take((grasp, polish_from), rows)
+            candidate = from_[:, jnp.maximum(source[k], 0)]
+            u0 = jnp.where(source[k] >= 0, candidate, jnp.where(source[k] == BEST, b_, l_))
+
+            def one(g: Grasp, u0: jax.Array):
+                c, B = contact_matrices(g, soft=soft)
+                u, kkt = polish_certified(
+                    u0, c, B, norm, threshold[k], options.polish_iterations, local[k]
+                )
+                return u, _value_or_inf(u, c, B, norm), kkt
+
+            u, v, kkt = jax.vmap(one)(g, u0)
+            better = v < v_
+            new = (
+                jnp.where(better[:, None], u, b_),
+                jnp.where(better, v, v_),
+                u,
+                (k >= first) | ~kkt,  # after the first rounds every open grasp runs them all
+            )
+            return new
+
+        return _over_open(index, pending, chunk, run, state)
+
+    start = polish_from[:, 0]
+    state = (start, value, start, open_)
+    return jax.lax.fori_loop(0, len(schedule), round_, state)[0]
+
+
+def _solve_rows(grasp: Grasp, valid: jax.Array, norm: str, soft: bool, options: SolverOptions):
+    """The solver's unit direction ``(b, 6)`` for the grasps of one device (``valid`` ``(b,)``:
+    the rows that are grasps rather than padding), as one program.
+
+    The seeds are scored on every row; the grasps where a seed certifies Q = 0 (most sampled
+    candidates that are not force closure) and the padding skip the rest: the descent, the
+    candidates and the polish run over fixed chunks of the rows still open, gathered in order, and
+    stop after them.
+    """
+    b = grasp.mu.shape[0]
+    static = (norm, soft, options)
+    seeds, best, value, y0 = _in_chunks(
+        lambda g: _seed_chunk(g, *static), grasp, _chunk(b, SEED_CHUNK)
+    )
+    open_ = valid & ~(value <= options.force_closure_tol)
+    found = _descend_open(grasp, y0, open_, *static)
+
+    chunk = _chunk(b, REFINE_CHUNK)
+    index, count = _compact(open_, chunk)
+
+    def candidates(rows, part):
+        def one(g: Grasp, s: jax.Array, y: jax.Array):
+            polish_from = pick_candidates(g, s, y, *static)
+            c, B = contact_matrices(g, soft=soft)
+            return polish_from, _value_or_inf(polish_from[0], c, B, norm)
+
+        return jax.vmap(one)(*_take((grasp, seeds, found), rows))
+
+    count_p = options.polish_candidates
+    polish_from = jnp.broadcast_to(
+        best[:, None], (b, min(count_p, seeds.shape[1] + y0.shape[1]), 6)
+    )
+    polish_from, start_value = _over_open(index, count, chunk, candidates, (polish_from, value))
+    polished = _polish_open(grasp, polish_from, start_value, open_, *static)
+    return jnp.where(open_[:, None], polished, best)
+
+
+def _layout(count: int, share: int, parts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How ``count <= parts * share`` rows fill ``parts`` shares of ``share`` rows, spread evenly
+    so that every device gets the same work: the row each slot takes (padding repeats its share's
+    first row), whether the slot holds a row rather than padding, and the slots holding the rows."""
     counts = [count // parts + (d < count % parts) for d in range(parts)]
     firsts = np.cumsum([0, *counts[:-1]])
     slot = np.arange(share)
     take = np.concatenate(
         [first + np.where(slot < m, slot, 0) for first, m in zip(firsts, counts, strict=True)]
     )
+    valid = np.concatenate([slot < m for m in counts])
     held = np.concatenate([d * share + np.arange(m) for d, m in enumerate(counts)])
-    return counts, np.minimum(take, max(count - 1, 0)), held
+    return np.minimum(take, max(count - 1, 0)), valid, held
 
 
-def _dispatch(fn, size: int, gather, block: int, parts: int) -> list:
-    """Start ``fn(count, *gather(rows))`` over ``size`` rows in calls of ``block`` rows (``parts``
-    shares, one per device), without waiting; :func:`_collect` waits for the outputs.
+def _on_devices(grasp: Grasp, valid: jax.Array, norm: str, soft: bool, options, devices: tuple):
+    """:func:`_solve_rows` on every device's share of the rows (``shard_map`` over a 1-D mesh of
+    ``devices``, no collective), or on the rows as they are for one device."""
+    static = (norm, soft, options)
+    if len(devices) == 1:
+        return _solve_rows(grasp, valid, *static)
+    from jaxgws.sharding import _shard_map, batch_mesh
 
-    ``gather(rows)``: the arrays of those rows (an index array, or a slice for a full call).
-    """
-    share = block // parts
-    calls = []
-    for start in range(0, size, block):
-        count = min(block, size - start)
-        if count == block:
-            counts, rows, held = [share] * parts, slice(start, start + block), None
-        else:
-            counts, take, held = _layout(count, share, parts)
-            rows = start + take
-        calls.append((held, fn(np.repeat(np.asarray(counts, np.int32), share), *gather(rows))))
-    return calls
+    def local(valid, *leaves):
+        return _solve_rows(Grasp(*leaves), valid, *static)
+
+    return _shard_map(local, batch_mesh(devices))(valid, *grasp)
 
 
-def _collect(calls: list) -> tuple:
-    """The outputs of :func:`_dispatch`'s calls as NumPy arrays, in row order."""
-    parts = [
-        [np.asarray(y) if held is None else np.asarray(y)[held] for y in out] for held, out in calls
-    ]
-    return tuple(np.concatenate(ys) for ys in zip(*parts, strict=True))
+def _padding(size: int, parts: int) -> tuple[int, np.ndarray | None, np.ndarray, np.ndarray | None]:
+    """Rows per device for a batch of ``size`` (a power of two, so nearby sizes share a program),
+    and the :func:`_layout` of the batch (``None`` for no gather when the batch fills it)."""
+    share = _pow2(-(-size // parts))
+    if share * parts == size:
+        return share, None, np.ones(size, bool), None
+    take, valid, held = _layout(size, share, parts)
+    return share, take, valid, held
 
 
-def _rows_of(arrays: tuple):
-    """``gather`` for :func:`_dispatch`: the rows of every array of ``arrays`` (NumPy pytrees)."""
-    return lambda rows: jax.tree_util.tree_map(lambda x: x[rows], arrays)
+def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, devices: tuple):
+    """``(q, u, closure)`` of a flat batch under ``jit``/``grad``/``vmap``: the solver program
+    inlined into the caller's, under ``stop_gradient``, and ``h(u*)`` re-evaluated differentiably."""
+    size = grasp.mu.shape[0]
+    if size < len(devices) or jax.sharding.get_abstract_mesh().manual_axes:
+        devices = devices[:1]  # inside a caller's shard_map: the rows are this device's already
+    _, take, valid, held = _padding(size, len(devices))
+    solve = jax.lax.stop_gradient(grasp)
+    if take is not None:  # a gather along the batch: under a caller's jit it moves rows
+        solve = jax.tree_util.tree_map(lambda x: x[take], solve)
+    # The barrier keeps the caller's operations on the inputs out of the solver's fusions and
+    # the padding mask from being folded in, so that the program computes what it does eagerly.
+    solve, valid = jax.lax.optimization_barrier((solve, jnp.asarray(valid)))
+    u = _on_devices(solve, valid, norm, soft, options, devices)
+    if held is not None:
+        u = u[held]
+    if len(devices) > 1:  # the value and its gradient along the batch too, not on every device
+        from jaxgws.sharding import AXIS, batch_mesh
+
+        rows = jax.sharding.NamedSharding(batch_mesh(devices), jax.sharding.PartitionSpec(AXIS))
+        grasp, u = jax.lax.with_sharding_constraint((grasp, u), rows)
+    return jax.vmap(lambda g, u: _finish_one(g, u, norm, soft, options))(grasp, u)
 
 
-def _in_blocks(fn, arrays: tuple, block: int, parts: int) -> tuple:
-    """``fn(count, *arrays)`` over the leading axis of ``arrays`` in calls of ``block`` rows
-    (see :func:`_dispatch`); outputs as NumPy arrays, in input order."""
-    size = jax.tree_util.tree_leaves(arrays)[0].shape[0]
-    return _collect(_dispatch(fn, size, _rows_of(arrays), block, parts))
+class _Engine:
+    """The solver program for one set of static options on ``devices``, compiled once per batch
+    size, with the CPU compile options on CPU; inputs and outputs are NumPy arrays.
 
-
-class _Stages:
-    """The staged solver's programs on ``devices``, in calls of a fixed block of rows.
-
-    ``seed`` scores the seeds, ``descent`` runs a piece of the descents (one row per start; a
-    second program, in smaller chunks, serves short pieces), ``candidates`` picks the directions
-    to polish, ``polish`` one polish with its KKT test (every round of :func:`polish_schedule`
-    runs through it), ``value`` the final exact value. Each program loops over chunks of its
-    block and stops after the rows it is given (:func:`_chunked`), so that one program per batch
-    size serves every round and piece, however few rows remain open.
-
-    On one device the jitted programs run as they are. On several, each block is split evenly
-    over a 1-D mesh and every device runs the single-device program on its share
-    (:mod:`jaxgws.sharding`), concurrently: the solver makes no LAPACK call, so forced CPU devices
-    are safe to run at once too, and each of them gets a core. Inputs and outputs are NumPy arrays.
+    A batch runs the program of an already compiled batch size up to 4x larger: the padding rows
+    skip all but the seeds, and a short last chunk (the CLI's) compiles nothing.
     """
 
     def __init__(self, norm: str, soft: bool, options: SolverOptions, devices: tuple):
         self.norm, self.soft, self.options, self.devices = norm, soft, options, devices
-        self.parts = len(devices)
-        self.sharded: list = []  # the ShardedBatchFn of each stage, when there are several devices
-        self.programs: dict = {}  # the jitted program of each stage, on one device
-        self.sizes: set[int] = set()  # batch sizes whose programs are compiled
-        static = (norm, soft, options)
-        self._seed = self._place("seed", SEED_BLOCK, lambda f, g: f(g, *static))
+        self.sizes: set[int] = set()  # padded batch sizes compiled (or being compiled)
+        self.executables: dict = {}
 
-        def descent(f, g, y, level, span):
-            return f(g, y, level, span, *static)
+        def program(valid: jax.Array, *leaves: jax.Array):
+            grasp = Grasp(*leaves)
+            u = _on_devices(grasp, valid, norm, soft, options, devices)
+            c, B = jax.vmap(lambda g: contact_matrices(g, soft=soft))(grasp)
+            q = jax.vmap(lambda u, c, B: combine(matrix_values(u, c, B), norm))(u, c, B)
+            closure = q > options.force_closure_tol
+            return jnp.where(closure, q, 0.0), u, closure
 
-        self._descent = self._place("descent", DESCENT_BLOCK, descent)
-        self._descent_small = self._place("descent", DESCENT_SMALL, descent, "descent_small")
-        self._candidates = self._place(
-            "candidates", REFINE_BLOCK, lambda f, g, s, y: f(g, s, y, *static)
-        )
-        self._polish = self._place(
-            "polish", REFINE_BLOCK, lambda f, g, u, t, local: f(g, u, t, local, *static)
-        )
-        self._value = self._place("value", SEED_BLOCK, lambda f, g, u: (f(g, u, norm, soft),))
+        self._jit = jax.jit(program, compiler_options=options_for(devices[0].platform))
+        if len(devices) == 1:
+            self.sharding = jax.sharding.SingleDeviceSharding(devices[0])
+        else:
+            from jaxgws.sharding import AXIS, batch_mesh
 
-    def _place(self, stage: str, chunk: int, call, name: str | None = None):
-        """``stage`` on the devices, in chunks of ``chunk`` rows: ``call(fn, grasp, *arrays)``
-        runs its batch function on one chunk. The placed function takes ``(count, grasp, *arrays)``
-        (see :func:`_chunked`)."""
-        platform = self.devices[0].platform
-        fn = _STAGE_FUNCTIONS[stage][0]
-        body = _chunked(lambda g, *rest: call(fn, g, *rest), chunk)
-        if len(self.devices) == 1:
-            (device,) = self.devices
-            program = jax.jit(body, compiler_options=options_for(platform))
-            self.programs[name or stage] = program
-            return lambda count, g, *rest: program(*jax.device_put((count, g, *rest), device))
-        from jaxgws.sharding import sharded
-
-        width = len(Grasp._fields)
-        # Concurrent even on CPU devices: safe without LAPACK (see the class docstring).
-        run = sharded(
-            lambda count, *xs: body(count, Grasp(*xs[:width]), *xs[width:]),
-            devices=self.devices,
-            serial=False,
-            compiler_options=options_for(platform),
-        )
-        self.sharded.append(run)
-        return lambda count, g, *rest: run.dispatch(count, *g, *rest)
-
-    def block(self, size: int, chunk: int) -> int:
-        """Rows per call for a batch of ``size`` rows in chunks of ``chunk``: the same number on
-        every device, a power of two up to one chunk, a power of two of chunks beyond (at most
-        ``CALL_ROWS`` rows)."""
-        rows = -(-size // self.parts)
-        if rows <= chunk:
-            return self.parts * min(_pow2(rows), chunk)
-        chunks = min(_pow2(-(-rows // chunk)), max(CALL_ROWS // chunk, 1))
-        return self.parts * chunk * chunks
+            spec = jax.sharding.PartitionSpec(AXIS)
+            self.sharding = jax.sharding.NamedSharding(batch_mesh(devices), spec)
 
     def size_for(self, size: int) -> int:
-        """The batch size whose programs a batch of ``size`` grasps runs: the smallest compiled
-        one that is at least ``size`` and at most 4x it, else ``size`` itself. Block sizes only
-        change speed, never results: a short last chunk (the CLI's) then compiles nothing."""
+        """The padded batch size a batch of ``size`` grasps runs: the smallest compiled one that
+        is at least ``size`` and at most 4x it, else its own."""
         fits = [s for s in self.sizes if size <= s <= 4 * size]
         if fits:
             return min(fits)
-        self.sizes.add(size)
-        return size
+        padded = _pow2(-(-size // len(self.devices))) * len(self.devices)
+        self.sizes.add(padded)
+        return padded
 
-    def seed(self, grasp: Grasp, size: int) -> tuple:
-        return _in_blocks(self._seed, (grasp,), self.block(size, SEED_BLOCK), self.parts)
+    def executable(self, padded: int, leaves: list[np.ndarray]):
+        """The program compiled for ``padded`` rows of arrays like ``leaves``."""
+        key = (padded, *((x.shape[1:], x.dtype.str) for x in leaves))
+        if key not in self.executables:
+            specs = [
+                jax.ShapeDtypeStruct((padded,) + x.shape[1:], x.dtype, sharding=self.sharding)
+                for x in [np.zeros(1, bool), *leaves]
+            ]
+            self.executables[key] = self._jit.lower(*specs).compile()
+        return self.executables[key]
 
-    def descend(self, grasp: Grasp, starts: np.ndarray, size: int) -> np.ndarray:
-        """The descended starts ``(b, S, 6)`` of ``starts`` ``(b, S, 6)``; NaN rows: dropped ones.
-
-        The descents run on the starts still kept, one row per start, in pieces that end at
-        the steps of ``merge_at``; after each piece, :func:`merge_starts` drops the starts that
-        have joined the path of a better-seeded start of their grasp.
-        """
-        y, kept = starts.copy(), np.ones(starts.shape[:2], bool)
-        level = np.zeros(starts.shape[:2], starts.dtype)
-        total = size * starts.shape[1]
-        big, small = self.block(total, DESCENT_BLOCK), self.block(total, DESCENT_SMALL)
-        steps = self.options.descent.iterations
-        merges = {min(max(k, 1), steps) for k in self.options.merge_at} - {steps}
-        # A piece ends where the float32 steps do, so that the pieces compose into descend's run.
-        coarse = min(max(self.options.descent.coarse_steps, 0), steps)
-        ends = sorted(merges | {coarse, steps} - {0})
-        for start, stop in zip([0, *ends[:-1]], ends, strict=True):
-            rows, cols = np.nonzero(kept)
-            span = np.array([[start, stop]], np.int32)
-
-            def gather(take, rows=rows, cols=cols, span=span):
-                r, s = rows[take], cols[take]  # one gather per call, into the call's layout
-                lanes = jax.tree_util.tree_map(lambda x: x[r], grasp)
-                return lanes, y[r, s], level[r, s], np.broadcast_to(span, (r.size, 2))
-
-            # A short piece (sampled batches leave few open grasps) runs in smaller chunks.
-            few = 2 * rows.size < DESCENT_BLOCK * self.parts
-            run, block = (self._descent_small, small) if few else (self._descent, big)
-            y[rows, cols], level[rows, cols] = _collect(
-                _dispatch(run, rows.size, gather, block, self.parts)
-            )
-            if stop in merges:
-                kept = merge_starts(y, kept, self.options.merge_distance)
-        return np.where(kept[..., None], y, np.nan)
-
-    def refine(self, grasp: Grasp, seeds: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
-        """The solver's direction ``(b, 6)`` for every grasp, polishing only while it pays.
-
-        The best descent result is polished with each threshold in turn until a polish lands on
-        a KKT point; only the grasps where none does run the rest of :func:`polish_schedule`
-        (up to about 20% of force-closure grasps on the YCB pools): 1.4-3.2 polishes per grasp
-        instead of 11. On up to 512 force-closure grasps per object (L-inf, L1, lam = 10, soft
-        fingers), Q stays within 1.2e-8 relative of running every polish on every grasp. The
-        rounds after those that start from fixed candidates do not depend on each other and run
-        as one call; results are taken in schedule order, as if they ran one by one.
-        """
-        # The block size follows the whole batch, not the open count: one program per batch size,
-        # and each round runs only the chunks that hold its pending grasps.
-        block = self.block(size, REFINE_BLOCK)
-        found = self.descend(grasp, starts, size)
-        polish_from, value = _in_blocks(self._candidates, (grasp, seeds, found), block, self.parts)
-        best, last = polish_from[:, 0].copy(), polish_from[:, 0].copy()
-        schedule = polish_schedule(polish_from.shape[1], self.options)
-        first = len(self.options.polish_thresholds)  # candidate 0 with every threshold
-        pending = np.arange(best.shape[0])
-        i = 0
-        while i < len(schedule) and pending.size:
-            # After the first rounds, consecutive rounds from fixed candidates are independent:
-            # they run as one call (the grasps left open then cost one call, not one per round).
-            group = [schedule[i]]
-            if i >= first and schedule[i][0] >= 0:
-                while i + len(group) < len(schedule) and schedule[i + len(group)][0] >= 0:
-                    group.append(schedule[i + len(group)])
-            u0 = []
-            for source, _, _ in group:
-                start = {BEST: best, LAST: last}.get(source)
-                u0.append(polish_from[pending, source] if start is None else start[pending])
-            u0 = np.concatenate(u0)
-            threshold = np.repeat([t for _, t, _ in group], pending.size).astype(best.dtype)
-            local = np.repeat([flag for _, _, flag in group], pending.size)
-            rows = np.tile(pending, len(group))
-
-            def gather(take, rows=rows, u0=u0, threshold=threshold, local=local):
-                g = jax.tree_util.tree_map(lambda x: x[rows[take]], grasp)
-                return g, u0[take], threshold[take], local[take]
-
-            calls = _dispatch(self._polish, rows.size, gather, block, self.parts)
-            u, v, kkt = _collect(calls)
-            for k in range(len(group)):  # in schedule order: ties keep the earlier polish
-                part = slice(k * pending.size, (k + 1) * pending.size)
-                better = v[part] < value[pending]
-                best[pending[better]], value[pending[better]] = u[part][better], v[part][better]
-                last[pending] = u[part]
-            if i < first:
-                pending = pending[~kkt]
-            i += len(group)
-        return best
-
-    def value(self, grasp: Grasp, u: np.ndarray, size: int) -> np.ndarray:
-        return _in_blocks(self._value, (grasp, u), self.block(size, SEED_BLOCK), self.parts)[0]
+    def __call__(self, grasp: Grasp) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        leaves = [np.asarray(x) for x in grasp]
+        size = leaves[0].shape[0]
+        padded = self.size_for(size)
+        share = padded // len(self.devices)
+        take, valid, held = _layout(size, share, len(self.devices))
+        if size == padded:
+            take, held = None, None
+        else:
+            leaves = [x[take] for x in leaves]
+        q, u, closure = (np.asarray(x) for x in self.executable(padded, leaves)(valid, *leaves))
+        if held is not None:
+            q, u, closure = q[held], u[held], closure[held]
+        return q, u, closure
 
     def compile(self, one: Grasp, size: int) -> None:
-        """Compile the programs a batch of ``size`` uses, from one grasp ``one`` (leaves ``(1, ...)``)."""
-        size = self.size_for(size)
-        # Stand-ins of the right shapes for every stage's arrays after the grasp, in _place order.
-        dtype = np.asarray(one.contacts).dtype
-        static = (self.norm, self.soft, self.options)
-        shapes = jax.eval_shape(lambda g: _seed_batch(g, *static), one)
-        seeds, starts = np.zeros(shapes[0].shape, dtype), np.zeros(shapes[3].shape, dtype)
-        u, level = np.eye(1, 6, dtype=dtype), np.zeros(1, dtype)
-        count = starts.shape[1]
-        span = np.array([[0, 1]], np.int32)
-        flags = (np.full(1, self.options.polish_thresholds[0], dtype), np.zeros(1, bool))
-        found = np.full(starts.shape, 1.0 / 6**0.5, dtype)
-        runs = (
-            (self._seed, (), self.block(size, SEED_BLOCK)),
-            (self._descent, (u, level, span), self.block(size * count, DESCENT_BLOCK)),
-            (self._descent_small, (u, level, span), self.block(size * count, DESCENT_SMALL)),
-            (self._candidates, (seeds, found), self.block(size, REFINE_BLOCK)),
-            (self._polish, (u, *flags), self.block(size, REFINE_BLOCK)),
-            (self._value, (u,), self.block(size, SEED_BLOCK)),
-        )
-        for i, (run, extra, block) in enumerate(runs):
-            if not self.sharded:  # one device: run the program once on padded copies
-                _in_blocks(run, (one, *extra), block, 1)
-            else:  # several: compile ahead of time, without running
-                rows = np.full(block, 1, np.int32)
-                g, *arrays = _pad_rows((one, *extra), 1, block)
-                self.sharded[i].compile(rows, *g, *arrays)
-
-
-def merge_starts(y: np.ndarray, kept: np.ndarray, distance: float) -> np.ndarray:
-    """``kept`` ``(b, S)`` less every start whose ``y`` ``(b, S, 6)`` lies within ``distance`` of
-    a kept start of its grasp ranked before it (starts are ranked by their seed's value)."""
-    # The y are unit vectors: ||y_s - y_r||^2 = 2 - 2 y_s . y_r, from one batched Gram product.
-    near = 1.0 - np.matmul(y, np.swapaxes(y, 1, 2)) < 0.5 * distance**2
-    kept = kept.copy()
-    for s in range(1, y.shape[1]):
-        kept[:, s] &= ~np.any(near[:, s, :s] & kept[:, :s], axis=1)
-    return kept
+        """Compile the program a batch of ``size`` grasps like ``one`` (leaves ``(1, ...)``) runs."""
+        self.executable(self.size_for(size), [np.asarray(x) for x in one])
 
 
 @functools.lru_cache(maxsize=32)
-def _stages(norm: str, soft: bool, options: SolverOptions, devices: tuple) -> _Stages:
-    return _Stages(norm, soft, options, devices)
+def _engine(norm: str, soft: bool, options: SolverOptions, devices: tuple) -> _Engine:
+    return _Engine(norm, soft, options, devices)
 
 
 def _device_list(devices) -> tuple:
@@ -740,39 +666,17 @@ def _device_list(devices) -> tuple:
     return devices
 
 
-def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, devices: tuple):
-    """``(q, u, closure)`` of a flat batch, descending only on the grasps the seeds leave open.
+def _is_traced(grasp: Grasp) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(grasp))
 
-    Most candidate grasps sampled on a mesh are not force closure, and for nearly all of them some
-    seed already has support value 0 (up to ``force_closure_tol``): that seed certifies Q = 0. Those
-    grasps are dropped on the host before the expensive descent, which runs on the rest only, in
-    blocks of a fixed size so that one program serves any number of open grasps. Traced inputs
-    (grad, jit, vmap) run the whole solve as one program on the caller's device instead.
-    """
-    size = grasp.mu.shape[0]
+
+def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, devices: tuple):
+    """``(q, u, closure)`` of a flat batch: the solver program compiled for the batch size, or,
+    for traced inputs (``grad``, ``jit``, ``vmap``), the same program inlined into the caller's."""
     if _is_traced(grasp):
-        # Padded to a power of two, so that eager grad/vmap calls on nearby sizes share a program;
-        # a power-of-two batch is passed as it is, which keeps a caller's batch sharding intact.
-        padded = _pow2(size)
-        # No compile options here: JAX stages this program into the caller's (jit, and the
-        # linearisation of grad), where the caller's options apply.
-        program = _program("quality", "")
-        if padded == size:
-            return program(grasp, norm, soft, options)
-        q, u, closure = program(_pad_rows(grasp, size, padded), norm, soft, options)
-        return q[:size], u[:size], closure[:size]
-    stages = _stages(norm, soft, options, devices)
-    # Host-side gathers in NumPy: indexing device arrays would compile a program per shape.
-    grasp = jax.tree_util.tree_map(np.asarray, grasp)
-    blocks = stages.size_for(size)  # the batch size the programs are compiled for
-    seeds, u, value, starts = stages.seed(grasp, blocks)
-    open_ = np.flatnonzero(~(value <= options.force_closure_tol))
-    if open_.size:
-        sub = jax.tree_util.tree_map(lambda x: x[open_], (grasp, seeds, starts))
-        u[open_] = stages.refine(*sub, blocks)
-    q = stages.value(grasp, u, blocks)
-    closure = q > options.force_closure_tol
-    return jnp.asarray(np.where(closure, q, 0.0)), jnp.asarray(u), jnp.asarray(closure)
+        return _solve_traced(grasp, norm, soft, options, devices)
+    q, u, closure = _engine(norm, soft, options, devices)(grasp)
+    return jnp.asarray(q), jnp.asarray(u), jnp.asarray(closure)
 
 
 def compile_for(
@@ -787,16 +691,15 @@ def compile_for(
     options: SolverOptions | None = None,
     devices: Sequence[jax.Device] | None = None,
 ) -> None:
-    """Compile, by running them once, the programs :func:`quality` uses on ``size`` grasps like these.
+    """Compile, without running it, the program :func:`quality` runs on ``size`` grasps like these.
 
-    Arguments as for :func:`quality` (hard fingers), for at least one grasp; its first grasp is
-    repeated. For callers that time compilation apart from scoring (the CLI, benchmarks).
+    Arguments as for :func:`quality` (hard fingers), for at least one grasp; its first grasp sets
+    the shapes. For callers that time compilation apart from scoring (the CLI, benchmarks).
     """
     options = SolverOptions() if options is None else options
-    stages = _stages(norm, False, options, _device_list(devices))
+    engine = _engine(norm, False, options, _device_list(devices))
     grasp = _hard_grasp(contacts, normals, com, mu, torque_scale).flatten()
-    one = jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], grasp)
-    stages.compile(one, size)
+    engine.compile(jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], grasp), size)
 
 
 def _hard_grasp(contacts, normals, com, mu, torque_scale) -> Grasp:
@@ -834,8 +737,10 @@ def quality(
         formulation, a relaxation kept for reproduction) or ``"qhull"`` (the paper's Qhull-8 baseline,
         CPU, L-inf/L1 with an 8-sided pyramid).
       options: solver options for ``method="exact"``.
-      devices: devices the batch is split over (default: all local devices). Concrete inputs
-        only: under ``jit``/``grad``/``vmap`` the solve runs where the caller's program runs.
+      devices: devices the batch is split over (default: all local devices), eagerly and under
+        ``jit``/``grad`` alike (each runs the program on its share under ``shard_map``); inside
+        a caller's ``shard_map`` the solve keeps to the device's rows. Under a caller's ``jit``
+        on inputs committed to one device, pass that device.
 
     Returns:
       :class:`QualityResult` with fields of batch shape ``B``.

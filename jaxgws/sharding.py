@@ -115,7 +115,9 @@ class ShardedBatchFn:
             serial = len(devices) > 1 and any(d.platform == "cpu" for d in devices)
         self.serial = bool(serial) and len(devices) > 1
         self._device = devices[0]
-        body = fn if self.serial else _shard_map(fn, mesh)
+        # Serial slices run under a one-device shard_map too, so that a function that spreads its
+        # own batch over the devices (the exact solver) sees a device's rows and keeps to them.
+        body = _shard_map(fn, batch_mesh(devices[:1]) if self.serial else mesh)
         self._jit = jax.jit(body, compiler_options=compiler_options)
         self._compiled: dict[tuple, Any] = {}
 

@@ -10,7 +10,7 @@ from conftest import load_certified
 
 from jaxgws.grasp import make_grasp
 from jaxgws.polish import _jacobian, _newton, _residual, _spd_solve, _states, is_kkt_point
-from jaxgws.quality import SolverOptions, _program
+from jaxgws.quality import SolverOptions, _solve_flat
 from jaxgws.support import combine, contact_matrices, matrix_values
 
 CASES = [
@@ -39,7 +39,9 @@ def _case(name: str, norm: str, soft: bool):
 
 
 def _directions(grasp, norm: str, soft: bool) -> np.ndarray:
-    return np.asarray(_program("quality", "")(grasp, norm, soft, SolverOptions())[1])
+    return np.asarray(
+        _solve_flat(grasp, norm, soft, SolverOptions(), tuple(jax.local_devices()))[1]
+    )
 
 
 @pytest.mark.parametrize(("name", "norm", "soft"), CASES)

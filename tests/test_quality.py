@@ -16,16 +16,18 @@ from hypothesis import strategies as st
 
 from jaxgws.quality import (
     SolverOptions,
-    _chunked,
-    _in_blocks,
-    _stages,
+    _compact,
+    _engine,
+    _over_open,
     compile_for,
     ferrari_canny,
     merge_starts,
     quality,
+    solve_direction,
 )
 from jaxgws.reference import certified_q
 from jaxgws.support import support_value
+from jaxgws.xla_options import cpu_options
 
 SETS = [
     "011_banana_n3_linf_ts1",
@@ -180,69 +182,87 @@ def test_batch_shapes_and_vmap_equal_loop(banana):
     np.testing.assert_allclose(per, flat, rtol=1e-12)
 
 
-def _cache_sizes():
-    """Compiled shapes of each staged program (one CPU device, hard fingers, L-inf)."""
-    stages = _stages("linf", False, SolverOptions(), tuple(jax.local_devices()))
-    return {name: program._cache_size() for name, program in stages.programs.items()}
+def _compiled():
+    """Compiled batch shapes of the solver program (one CPU device, hard fingers, L-inf)."""
+    return set(_engine("linf", False, SolverOptions(), tuple(jax.local_devices())).executables)
 
 
 def test_no_recompile_for_same_shapes(drill):
     c, n, com = drill["contacts"][:16], drill["normals"][:16], drill["com"]
     ferrari_canny(c, n, com, mu=0.3).block_until_ready()
-    before = _cache_sizes()
-    # The staged solve runs the CPU-tuned programs (16 grasps: the descent's small chunks only).
-    assert all(before[stage] > 0 for stage in ("seed", "descent_small", "polish", "value"))
+    before = _compiled()
+    assert before
     ferrari_canny(c + 1e-3, n, com + 1e-3, mu=0.35).block_until_ready()
     ferrari_canny(c[:12], n[:12], com, mu=0.3).block_until_ready()  # pads to 16 as well
-    assert _cache_sizes() == before
+    assert _compiled() == before
 
 
-def test_chunked_calls_return_rows_in_order_and_skip_empty_chunks():
-    run = jax.jit(_chunked(lambda x: (x * 2.0,), 4))
+def test_chunks_run_the_listed_rows_in_order_and_skip_the_rest():
+    mask = jnp.asarray([False, True, True, False, True, False, False, False, False, False])
+    index, count = _compact(mask, 4)
+    assert int(count) == 3 and index.tolist() == [1, 2, 4] + [10] * 9  # 10: past the end
+    calls = []
 
-    def two_devices(count, x):  # what a 2-device mesh does with a call: one half per device
-        halves = [run(count[s], x[s]) for s in (slice(0, 8), slice(8, 16))]
-        return (np.concatenate([np.asarray(h[0]) for h in halves]),)
+    def body(rows, part):
+        calls.append(rows.shape)
+        return (part[0] + 100.0 * rows.astype(float), part[1] + 1)
 
-    x = np.arange(22.0)  # a full call of 16 rows, then 6 rows spread 3 and 3 over the halves
-    np.testing.assert_array_equal(_in_blocks(two_devices, (x,), 16, 2)[0], 2.0 * x)
-    # Chunks past the count are not computed: the program leaves their outputs at zero.
-    out = np.asarray(run(np.full(16, 5, np.int32), np.arange(1.0, 17.0))[0])
-    assert np.all(out[:8] > 0) and np.all(out[8:] == 0)
+    x, runs = jnp.arange(10.0), jnp.zeros(10, jnp.int32)
+    out, seen = jax.jit(lambda i, c, s: _over_open(i, c, 4, body, s))(index, count, (x, runs))
+    np.testing.assert_array_equal(out, np.arange(10.0) + 100.0 * np.asarray(mask) * np.arange(10))
+    # The listed rows ran once each; the others, and the two chunks after the count, never ran.
+    assert seen.tolist() == np.asarray(mask, int).tolist() and calls == [(4,)]
+    none, zero = _compact(jnp.zeros(10, bool), 4)
+    out, seen = _over_open(none, zero, 4, body, (x, runs))
+    assert int(zero) == 0 and not np.any(np.asarray(seen))
 
 
 def test_compile_for_leaves_nothing_to_compile(drill):
-    """A batch size no other test uses (100 pads to 128), so the programs cannot be cached already."""
+    """A batch size no other test uses (100 pads to 128), so the program cannot be cached already."""
     index = np.arange(100) % len(drill["contacts"])
     c, n, com = drill["contacts"][index], drill["normals"][index], drill["com"]
     compile_for(c[:1], n[:1], com, mu=0.31, size=100)
-    before = _cache_sizes()
+    before = _compiled()
     ferrari_canny(c, n, com, mu=0.3).block_until_ready()
-    assert _cache_sizes() == before
-    # A shorter batch (a last chunk) runs the programs compiled for 100 rather than its own.
-    ferrari_canny(c[:60], n[:60], com, mu=0.3).block_until_ready()
-    assert _cache_sizes() == before
+    assert _compiled() == before
+    # A shorter batch (a last chunk) runs the program compiled for 100 rather than its own.
+    short = np.asarray(ferrari_canny(c[:60], n[:60], com, mu=0.3))
+    assert _compiled() == before
+    # Its padding rows skip the solve and never reach the results.
+    np.testing.assert_allclose(short, np.asarray(ferrari_canny(c, n, com, mu=0.3))[:60], rtol=1e-12)
 
 
-def test_staged_solve_matches_one_program(drill):
-    """Concrete inputs drop seed-certified non-FC grasps before the descent; traced inputs run one
-    program over all. Both must give the same Q on a mix of FC and non-FC grasps."""
+def test_jit_equals_eager(drill):
+    """One program: under the caller's jit (with the solver's CPU options) it gives the eager
+    results, seed-certified non-FC grasps included, and its gradient is finite."""
     c = np.concatenate([drill["contacts"][:6], drill["nonfc_contacts"][:6]])
     n = np.concatenate([drill["normals"][:6], drill["nonfc_normals"][:6]])
-    staged = np.asarray(ferrari_canny(c, n, drill["com"], mu=0.3))
-    traced = np.asarray(jax.jit(lambda c: ferrari_canny(c, n, drill["com"], mu=0.3))(c))
-    assert np.all(staged[:6] > 0) and np.all(staged[6:] == 0)
-    np.testing.assert_allclose(staged, traced, rtol=1e-10, atol=0)
+    eager = np.asarray(ferrari_canny(c, n, drill["com"], mu=0.3))
+    options = cpu_options()
+    q = jax.jit(lambda c: ferrari_canny(c, n, drill["com"], mu=0.3), compiler_options=options)(c)
+    value, grad = jax.jit(
+        jax.value_and_grad(lambda c: ferrari_canny(c, n, drill["com"], mu=0.3).sum()),
+        compiler_options=options,
+    )(c)
+    assert np.all(eager[:6] > 0) and np.all(eager[6:] == 0)
+    np.testing.assert_allclose(np.asarray(q), eager, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(float(value), eager.sum(), rtol=1e-12)
+    assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)
 
 
-def test_staged_polishes_match_every_polish_l1(drill):
-    """The staged solve stops polishing at a KKT point; the traced one runs every polish. With L1
-    (where ties make the contact states hardest to read) both give the same Q."""
+def test_kkt_stop_and_merging_match_every_polish_l1(drill):
+    """The program merges descents and stops polishing at a KKT point; ``solve_direction`` runs
+    every start to the end and every polish. With L1 (where ties make the contact states hardest
+    to read) both give the same Q."""
     c, n, com = drill["contacts"], drill["normals"], drill["com"]
-    staged = np.asarray(ferrari_canny(c, n, com, mu=0.3, norm="l1"))
-    traced = np.asarray(jax.jit(lambda c: ferrari_canny(c, n, com, mu=0.3, norm="l1"))(c))
-    assert np.all(staged > 0)
-    np.testing.assert_allclose(staged, traced, rtol=1e-8, atol=0)
+    res = quality(c, n, com, mu=0.3, norm="l1")
+    from jaxgws.grasp import make_grasp
+
+    g = make_grasp(c, n, com, mu=0.3)
+    u = jax.jit(jax.vmap(lambda g: solve_direction(g, "l1", False, SolverOptions())))(g)
+    every = np.asarray(jax.vmap(lambda u, g: support_value(u, g, norm="l1"))(u, g))
+    assert np.all(np.asarray(res.q) > 0)
+    np.testing.assert_allclose(np.asarray(res.q), every, rtol=1e-8, atol=0)
 
 
 def test_merge_starts_drops_followers_of_kept_starts_only():

@@ -70,9 +70,10 @@ _TWO_DEVICES = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.mesh import load_mesh
-    from jaxgws.quality import SolverOptions, _stages, compile_for, quality
+    from jaxgws.quality import SolverOptions, _engine, compile_for, quality
     from jaxgws.sampling import sample_grasps
     from jaxgws.sharding import _shard_map, sharded
+    from jaxgws.xla_options import cpu_options
     from test_sharding import _batch, _support_fn
 
     # Closed-form kernel: bit for bit the same on two devices as on one.
@@ -88,9 +89,9 @@ _TWO_DEVICES = textwrap.dedent(
     assert sharded(_support_fn).serial and not sharded(_support_fn, serial=False).serial
 
     # quality splits its own batch over both devices and runs them concurrently (the solver makes
-    # no LAPACK call). Each device scores its half of every block with the program one device runs
-    # on a batch of that size, compiled under shard_map: equal to one device's result on the two
-    # halves up to rounding (1e-15 measured).
+    # no LAPACK call). Each device runs the program one device runs on a batch of its half's size,
+    # under shard_map, in chunks of the same size: the same results as one device on the halves
+    # or on the whole batch.
     m = load_mesh("035_power_drill", com="points")
     g = sample_grasps(m, 4, 32, seed=0)
     c, n = g.contacts[:16], g.normals[:16]
@@ -104,13 +105,13 @@ _TWO_DEVICES = textwrap.dedent(
         u = np.concatenate([h.direction for h in one])  # unique for force-closure grasps only
         np.testing.assert_allclose(both.direction[both.q > 0], u[both.q > 0], atol=1e-6)
     assert 2 <= np.count_nonzero(both.q > 0) <= 14, both.q  # both stages ran, on mixed blocks
-    stages = _stages("linf", False, SolverOptions(), tuple(jax.devices()))
-    assert [(r.n_devices, r.serial) for r in stages.sharded] == [(2, False)] * 6
+    engine = _engine("linf", False, SolverOptions(), tuple(jax.devices()))
+    assert engine.sharding.mesh.devices.size == 2
     # compile_for compiles ahead of time what a later call of that size runs: nothing is left.
     compile_for(c[:1], n[:1], com, mu=0.3, size=24)
-    compiled = [len(r._compiled) for r in stages.sharded]
+    compiled = set(engine.executables)
     quality(g.contacts[:24], g.normals[:24], com, mu=0.3)
-    assert [len(r._compiled) for r in stages.sharded] == compiled
+    assert set(engine.executables) == compiled
 
     def exact(c, n):
         r = quality(c, n, com, mu=0.3)
@@ -118,16 +119,20 @@ _TWO_DEVICES = textwrap.dedent(
 
     two = sharded(exact)
     collective = r"all-gather|all-reduce|collective-permute|all-to-all"
-    # The one-program form used off CPU: shard_map leaves no collective in the exact solver.
+    # Under a caller's shard_map the solver keeps to each device's rows: no collective.
     spec = jax.ShapeDtypeStruct(c.shape, c.dtype, sharding=two.sharding)
     hlo = jax.jit(_shard_map(exact, two.mesh)).lower(spec, spec).compile().as_text()
     assert not re.search(collective, hlo)
     assert "lapack" not in hlo.lower()  # what makes the concurrent CPU runs above safe
+    # A serial sharded function sees one device's rows too.
+    serial = sharded(exact, compiler_options=cpu_options())
+    assert serial.serial
+    np.testing.assert_allclose(serial(c, n)[0], both.q, rtol=1e-12, atol=0)
 
-    # Traced: under the caller's jit, batch-sharded inputs stay data parallel. XLA partitions the
-    # whole solve along the batch with no collective (a batched lax.top_k would gather it), and
-    # each device's rows give one device's Q.
-    traced = jax.jit(lambda c, n: quality(c, n, com, mu=0.3).q)
+    # Traced: under the caller's jit the same program runs under shard_map over the devices, so
+    # batch-sharded inputs stay data parallel with no collective, and each device's rows give one
+    # device's Q.
+    traced = jax.jit(lambda c, n: quality(c, n, com, mu=0.3).q, compiler_options=cpu_options())
     placed = [jax.device_put(x, two.sharding) for x in (c, n)]  # 16 rows: no padding
     q = traced(*placed)
     assert q.sharding.spec == two.sharding.spec, q.sharding

@@ -4,8 +4,11 @@ import jax
 import numpy as np
 from conftest import load_certified
 
+from jaxgws.descent import descend_steps, exact_value
 from jaxgws.grasp import make_grasp
-from jaxgws.quality import SolverOptions, _program
+from jaxgws.polish import polish_certified
+from jaxgws.quality import SolverOptions, _precondition, _seed_chunk, pick_candidates
+from jaxgws.support import contact_matrices, lever_arms
 from jaxgws.xla_options import _CPU_OPTIONS, _accepted, cpu_options, options_for
 
 
@@ -16,38 +19,57 @@ def test_unknown_options_are_dropped():
     assert options_for("gpu") is None and options_for("cpu") == cpu_options()
 
 
+def _both(fn):
+    """``fn`` jitted with XLA's defaults and with the solver's CPU options."""
+    return jax.jit(fn), jax.jit(fn, compiler_options=cpu_options())
+
+
 def test_options_do_not_change_results():
-    """The staged programs with the CPU options against the same programs with XLA's defaults."""
+    """The solver's stages with the CPU options against the same stages with XLA's defaults."""
     d = load_certified("035_power_drill_n4_linf_ts1")
     grasp = make_grasp(d["contacts"][:8], d["normals"][:8], d["com"], mu=0.3).flatten()
     grasp = jax.tree_util.tree_map(np.asarray, grasp)
     options = SolverOptions()
-    seeds, _, value, starts = _program("seed", "")(grasp, "linf", False, options)
-    tuned = _program("seed", "cpu")(grasp, "linf", False, options)
-    np.testing.assert_allclose(tuned[2], value, rtol=1e-12)
+    plain, tuned = _both(lambda g: _seed_chunk(g, "linf", False, options))
+    seeds, _, value, starts = plain(grasp)
+    np.testing.assert_allclose(tuned(grasp)[2], value, rtol=1e-12)
     rows = np.repeat(np.arange(8), starts.shape[1])
     lanes = jax.tree_util.tree_map(lambda x: x[rows], grasp)
-    y0, level = np.asarray(starts).reshape(-1, 6), np.zeros(rows.size)
+    y0 = np.asarray(starts).reshape(-1, 6)
+
+    def descent(first, steps, options):
+        def run(lanes, y0):
+            def one(g, y):
+                c, B = contact_matrices(g, soft=False)
+                scale = _precondition(lever_arms(g))
+                return descend_steps(y, 0.0, c, B, scale, "linf", options.descent, first, steps)
+
+            return jax.vmap(one)(lanes, y0)[0]
+
+        return [np.asarray(f(lanes, y0)) for f in _both(run)]
+
     # The float32 coarse steps: 3 of them, 9e-7 apart; chaotic descents then amplify float32's
     # rounding differences (1e-4 after 10 steps).
-    span = np.tile(np.array([[0, 3]], np.int32), (rows.size, 1))
-    y, _ = _program("descent", "")(lanes, y0, level, span, "linf", False, options)
-    tuned_y, _ = _program("descent", "cpu")(lanes, y0, level, span, "linf", False, options)
-    np.testing.assert_allclose(np.asarray(tuned_y), np.asarray(y), atol=1e-5)
+    y, tuned_y = descent(0, 3, options)
+    np.testing.assert_allclose(tuned_y, y, atol=1e-5)
     # The float64 steps, all from the start: 20 of the 40, since a start that keeps backing off
     # at a kink later on amplifies the rounding differences too (6e-4 after 40 steps, 9e-12
     # after 20).
     fine = options._replace(descent=options.descent._replace(coarse_steps=0))
-    span = np.tile(np.array([[0, 20]], np.int32), (rows.size, 1))
-    y, _ = _program("descent", "")(lanes, y0, level, span, "linf", False, fine)
-    tuned_y, _ = _program("descent", "cpu")(lanes, y0, level, span, "linf", False, fine)
-    np.testing.assert_allclose(np.asarray(tuned_y), np.asarray(y), atol=1e-9)
-    y = np.asarray(y).reshape(starts.shape)
-    polish_from, _ = _program("candidates", "")(grasp, seeds, y, "linf", False, options)
-    tuned_from, _ = _program("candidates", "cpu")(grasp, seeds, y, "linf", False, options)
-    np.testing.assert_allclose(np.asarray(tuned_from), np.asarray(polish_from), atol=1e-9)
-    flags = (polish_from[:, 0], np.full(8, 0.1), np.zeros(8, bool))
-    u_plain, v_plain, _ = _program("polish", "")(grasp, *flags, "linf", False, options)
-    u_tuned, v_tuned, _ = _program("polish", "cpu")(grasp, *flags, "linf", False, options)
+    y, tuned_y = descent(0, 20, fine)
+    np.testing.assert_allclose(tuned_y, y, atol=1e-9)
+    y = y.reshape(starts.shape)
+    plain, tuned = _both(jax.vmap(lambda g, s, y: pick_candidates(g, s, y, "linf", False, options)))
+    polish_from = np.asarray(plain(grasp, seeds, y))
+    np.testing.assert_allclose(np.asarray(tuned(grasp, seeds, y)), polish_from, atol=1e-9)
+
+    def polished(g, u0):
+        c, B = contact_matrices(g, soft=False)
+        u, _ = polish_certified(u0, c, B, "linf", 0.1, options.polish_iterations, False)
+        return u, exact_value(u, c, B, "linf")
+
+    plain, tuned = _both(jax.vmap(polished))
+    u_plain, v_plain = plain(grasp, polish_from[:, 0])
+    u_tuned, v_tuned = tuned(grasp, polish_from[:, 0])
     np.testing.assert_allclose(np.asarray(u_tuned), np.asarray(u_plain), atol=1e-9)
     np.testing.assert_allclose(np.asarray(v_tuned), np.asarray(v_plain), rtol=1e-12)
