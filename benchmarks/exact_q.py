@@ -330,10 +330,16 @@ def run_object(name, args, failures, worker):
         f_fc, m_fc, _ = throughput(*fc, jnp.float64, args.repeats)
         res["rate_fc"], res["median_fc"] = args.batch / m_fc, m_fc
         print(f"float64 batch {args.batch}, FC only: {res['rate_fc']:.0f} grasps/s", flush=True)
-        if len(jax.local_devices()) > 1:
-            res["rate_fc_1"] = args.batch / throughput(*fc, jnp.float64, args.repeats, one)[1]
-            print(f"  on one device: {res['rate_fc_1']:.0f} grasps/s", flush=True)
         q_fc = exact(*fc, jnp.float64)
+        if len(jax.local_devices()) > 1:
+            _, m_1, q_1 = throughput(*fc, jnp.float64, args.repeats, one)
+            res["rate_fc_1"] = args.batch / m_1
+            res["devices_rel_fc"] = float(np.max(np.abs(q_1 - q_fc) / q_fc))
+            print(
+                f"  on one device: {res['rate_fc_1']:.0f} grasps/s, max rel. difference to all "
+                f"devices {res['devices_rel_fc']:.1e}",
+                flush=True,
+            )
         for key, call in calls.items():
             m_j = throughput(*fc, jnp.float64, args.repeats, call=call)[1]
             res[f"rate_fc_{key}"] = args.batch / m_j
@@ -534,6 +540,11 @@ def table(results, args, info) -> str:
                 f"{label}: compile time ≈ first - median (s)",
                 [f"{r[f'first_{key}'] - r[f'median_{key}']:.1f}" for r in results],
             )
+    if "devices_rel_fc" in results[0]:
+        row(
+            "one device vs all devices Q, max rel. difference, FC only",
+            [fmt(r["devices_rel_fc"]) for r in results],
+        )
     if "jit_rel" in results[0]:
         row(
             "jit vs eager Q, max rel. difference, sampled / FC only",

@@ -547,14 +547,13 @@ def _on_devices(grasp: Grasp, valid: jax.Array, norm: str, soft: bool, options, 
     return _shard_map(local, batch_mesh(devices))(valid, *grasp)
 
 
-def _padding(size: int, parts: int) -> tuple[int, np.ndarray | None, np.ndarray, np.ndarray | None]:
-    """Rows per device for a batch of ``size`` (a power of two, so nearby sizes share a program),
-    and the :func:`_layout` of the batch (``None`` for no gather when the batch fills it)."""
+def _padding(size: int, parts: int) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
+    """The :func:`_layout` of a batch of ``size`` on ``parts`` devices with a power of two of
+    rows each (so that nearby sizes share a program); ``None`` (no gather) where it fills them."""
     share = _pow2(-(-size // parts))
     if share * parts == size:
-        return share, None, np.ones(size, bool), None
-    take, valid, held = _layout(size, share, parts)
-    return share, take, valid, held
+        return None, np.ones(size, bool), None
+    return _layout(size, share, parts)
 
 
 def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, devices: tuple):
@@ -563,7 +562,7 @@ def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, d
     size = grasp.mu.shape[0]
     if size < len(devices) or jax.sharding.get_abstract_mesh().manual_axes:
         devices = devices[:1]  # inside a caller's shard_map: the rows are this device's already
-    _, take, valid, held = _padding(size, len(devices))
+    take, valid, held = _padding(size, len(devices))
     solve = jax.lax.stop_gradient(grasp)
     if take is not None:  # a gather along the batch: under a caller's jit it moves rows
         solve = jax.tree_util.tree_map(lambda x: x[take], solve)
@@ -636,10 +635,9 @@ class _Engine:
         leaves = [np.asarray(x) for x in grasp]
         size = leaves[0].shape[0]
         padded = self.size_for(size)
-        share = padded // len(self.devices)
-        take, valid, held = _layout(size, share, len(self.devices))
+        take, valid, held = _layout(size, padded // len(self.devices), len(self.devices))
         if size == padded:
-            take, held = None, None
+            held = None
         else:
             leaves = [x[take] for x in leaves]
         q, u, closure = (np.asarray(x) for x in self.executable(padded, leaves)(valid, *leaves))
