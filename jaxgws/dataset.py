@@ -671,10 +671,14 @@ def is_dataset_run(args) -> bool:
 
 def run_cli(args) -> int:
     """``jaxgws score`` with several inputs or ``--engine``: a Parquet result folder."""
-    from jaxgws.cli import CliError, _say, _setup_devices, _setup_jax
+    from jaxgws.cli import CliError, _say, _setup_devices, _setup_jax, contact_model_args
 
     if args.method != "exact":
         raise CliError(f"--method {args.method} scores one file at a time; give one input file")
+    if contact_model_args(args)[0] != "hard":
+        raise CliError(
+            "dataset runs score hard fingers only; score soft fingers one file at a time"
+        )
     engine = args.engine or "local"
     if engine == "local":
         _setup_devices(args)

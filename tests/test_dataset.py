@@ -152,6 +152,11 @@ def test_cli_folder_glob_and_errors(inputs, single, banana, tmp_path, capsys):
     assert "broken.npz" in err and "not an .npz" in err and len(err.splitlines()) == 1
     table = dataset.read_results(out2)
     assert table.num_rows == 44
+    # Soft fingers are scored one file at a time: refused in one line before any work.
+    out3 = str(tmp_path / "cli3")
+    soft = ["--contact-model", "soft", "--torsion", "0.01"]
+    assert cli.main(["score", pattern, "--com", *com, "-o", out3, "--quiet", *soft]) == 2
+    assert "hard fingers only" in capsys.readouterr().err and not os.path.exists(out3)
     # No centre of mass anywhere (.csv files hold none): an error naming the file.
     with pytest.raises(dataset.DatasetError, match=r"g1\.csv: no centre of mass"):
         dataset.score_dataset(inputs[1], tmp_path / "nocom", block_size=BLOCK)
