@@ -146,8 +146,8 @@ class DescentOptions(NamedTuple):
     """
 
     iterations: int = 40
-    width_start: float = 10.0
-    width_end: float = 1e-5
+    width_start: float = 1.0
+    width_end: float = 1e-6
     floor: float = 3.0
     floor_end: float = 1.0
     max_step: float = 0.5
@@ -286,7 +286,9 @@ def _newton(
     cu, bu = jnp.sum(c * u, axis=-1), jnp.sum(B * u, axis=-1)
     rho = jnp.sqrt(jnp.sum(u * u))
     exact = combine(cu + safe_norm(bu), norm) / rho
-    width = options.width_start * _exp_schedule(level * log_ratio) * exact
+    # The width applies to c_i . u and B_i u at u = s y, whose length is rho: relative to h(u),
+    # not to h(u / rho), or the smoothing would shrink with the torque scale times the object size.
+    width = options.width_start * _exp_schedule(level * log_ratio) * exact * rho
     # A zero value means y already certifies Q = 0; keep the width positive for the algebra.
     width = jnp.maximum(width, jnp.finfo(y.dtype).tiny)
     # Value and gradient in y of f(y) = h_delta(s y) / ||s y||, and the curvature of the convex

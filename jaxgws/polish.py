@@ -187,10 +187,17 @@ def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:
     A batched SVD (``lstsq``) costs more than the whole Newton polish on CPU; the tiny ridge keeps
     the normal equations solvable when the multipliers are not unique.
     """
+    # Rows and columns equilibrated first: with a small torque scale times object size the force
+    # and torque blocks differ by many orders of magnitude, and the normal equations square that.
+    rows = jnp.sqrt(jnp.sum(a * a, axis=1))
+    a, b = (x / jnp.where(rows > 0, rows, 1.0).reshape((-1,) + (1,) * (x.ndim - 1)) for x in (a, b))
+    cols = jnp.sqrt(jnp.sum(a * a, axis=0))
+    cols = jnp.where(cols > 0, cols, 1.0)
+    a = a / cols
     ata = a.T @ a
     ridge = 1e-12 * (jnp.trace(ata) + jnp.finfo(a.dtype).tiny)
     regular = ata + ridge * jnp.eye(a.shape[1], dtype=a.dtype)
-    return _spd_solve(regular, a.T @ b, ridge)
+    return _spd_solve(regular, a.T @ b, ridge) / cols
 
 
 def _newton(u0, c, B, norm, threshold, iterations, local):

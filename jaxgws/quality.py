@@ -56,7 +56,8 @@ class SolverOptions(NamedTuple):
       polish_candidates: best descent results that are polished.
       polish_thresholds: state-detection tolerances tried for each polished candidate.
       polish_iterations: damped Newton steps of each polish.
-      force_closure_tol: Q at or below this (in units of unit normal force) is reported as 0.
+      force_closure_tol: Q at or below this (in units of unit normal force) is reported as 0; so is
+        Q within the dtype's rounding of the support function's terms (:func:`rounding_level`).
     """
 
     random_directions: int = 256
@@ -86,6 +87,27 @@ class QualityResult(NamedTuple):
     q: jax.Array
     direction: jax.Array
     force_closure: jax.Array
+
+
+# A Q within this many units of the dtype's rounding of h's terms is noise, not force closure:
+# float32 left Q of 1e-11 .. 6e-9 on grasps that are not force closure.
+ROUNDING_UNITS = 16.0
+
+
+def rounding_level(u: jax.Array, c: jax.Array, B: jax.Array) -> jax.Array:
+    """Scalar: ``ROUNDING_UNITS`` rounding units of the dtype times the size of the terms of ``h(u)``,
+    ``sum_i sum_k |c_ik u_k| + |B_ijk u_k|`` (``u``: ``(6,)``; :func:`contact_matrices`' ``c``, ``B``).
+
+    A computed ``h(u)`` at or below it cannot be told from 0: the products that make up each
+    contact value round to this order whatever the torque scale or the object size.
+    """
+    terms = jnp.sum(jnp.abs(c * u)) + jnp.sum(jnp.abs(B * u))
+    return ROUNDING_UNITS * jnp.finfo(u.dtype).eps * terms
+
+
+def _above_rounding(q: jax.Array, u: jax.Array, c: jax.Array, B: jax.Array) -> jax.Array:
+    """``q`` where it exceeds :func:`rounding_level` at ``u``, else 0."""
+    return jnp.where(q > rounding_level(u, c, B), q, 0.0)
 
 
 def _precondition(arms: jax.Array) -> jax.Array:
@@ -265,7 +287,7 @@ def _finish_one(grasp: Grasp, u: jax.Array, norm: str, soft: bool, options: Solv
     s, tau = jax.lax.stop_gradient(multipliers(u, c, B, norm))
     lagrangian = u @ (jnp.sum(s[:, None] * c, axis=0) + jnp.einsum("nmk,nm->k", B, tau))
     q = jax.lax.stop_gradient(q) + (lagrangian - jax.lax.stop_gradient(lagrangian))
-    closure = q > options.force_closure_tol
+    closure = (q > options.force_closure_tol) & (q > rounding_level(u, c, B))
     return jnp.where(closure, q, 0.0), u, closure
 
 
@@ -289,7 +311,13 @@ def _seed_batch(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
         order = _start_order(values, options)  # its first is the best seed
         y0 = _unit(seeds[order] / _precondition(lever_arms(g)))
         best = seeds[order[0]]
-        return seeds, best, combine(matrix_values(best, c, B), norm), y0
+        # A best seed at rounding level certifies Q = 0: the grasp skips the descent.
+        return (
+            seeds,
+            best,
+            _above_rounding(combine(matrix_values(best, c, B), norm), best, c, B),
+            y0,
+        )
 
     return jax.vmap(one)(grasp)
 
@@ -354,7 +382,7 @@ def _polish_batch(
 def _value_batch(grasp: Grasp, u: jax.Array, norm: str, soft: bool) -> jax.Array:
     def one(g: Grasp, u: jax.Array) -> jax.Array:
         c, B = contact_matrices(g, soft=soft)
-        return combine(matrix_values(u, c, B), norm)
+        return _above_rounding(combine(matrix_values(u, c, B), norm), u, c, B)
 
     return jax.vmap(one)(grasp, u)
 

@@ -1,0 +1,116 @@
+"""Build the certified sets of the grasps users score (antipodal, soft, L1, small/large torque scale).
+
+Each set: antipodal candidates sampled on a bundled YCB mesh (``jaxgws.sample_grasps``, this
+script's seeds), centre of mass = the mesh's volume centroid (``load_mesh(...).com``), mu = 0.3,
+certified one at a time with ``jaxgws.reference.certified_solve`` (independent of the solver) until
+``FC`` force-closure and ``NONFC`` non-force-closure grasps are found. Force-closure grasps whose
+certified bracket did not close to ``GAP`` are skipped. The format is described in README.md.
+
+Usage: ``python tests/data/make_sets.py [NAME ...]`` (default: every set; a few minutes each on
+one core).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from jaxgws.mesh import load_mesh
+from jaxgws.reference import certified_solve
+from jaxgws.sampling import sample_grasps
+
+HERE = pathlib.Path(__file__).resolve().parent
+MU = 0.3
+FC, NONFC = 12, 6
+GAP = 1e-7  # largest relative certified gap kept
+# Q ~ 3e-7 with torque scale 1e-3 lies near the reference's roundoff margin (1e-14 x the wrench-space
+# radius): its brackets close to 1e-7 .. 1e-6 only.
+GAPS = {"011_banana_n3_linf_ts0.001_antipodal": 1e-6}
+TOL = 3e-8  # the certified solves stop at this gap
+CANDIDATES = 256
+
+# name: (object, contacts, norm, torque_scale, contact_model, torsion, sampler seed)
+SETS = {
+    "035_power_drill_n4_linf_ts1_antipodal": ("035_power_drill", 4, "linf", 1.0, "hard", 0.0, 181),
+    "006_mustard_bottle_n2_linf_ts1_soft": (
+        "006_mustard_bottle",
+        2,
+        "linf",
+        1.0,
+        "soft",
+        0.01,
+        182,
+    ),
+    "011_banana_n3_linf_ts1_soft": ("011_banana", 3, "linf", 1.0, "soft", 0.01, 183),
+    "035_power_drill_n4_l1_ts1_antipodal": ("035_power_drill", 4, "l1", 1.0, "hard", 0.0, 184),
+    "011_banana_n3_linf_ts0.001_antipodal": ("011_banana", 3, "linf", 1e-3, "hard", 0.0, 185),
+    "035_power_drill_n4_linf_ts10_antipodal": (
+        "035_power_drill",
+        4,
+        "linf",
+        10.0,
+        "hard",
+        0.0,
+        186,
+    ),
+}
+
+
+def build(name: str) -> dict:
+    obj, n, norm, lam, model, torsion, seed = SETS[name]
+    mesh = load_mesh(obj)
+    com = np.asarray(mesh.com, dtype=np.float64)
+    g = sample_grasps(mesh, n, CANDIDATES, method="antipodal", seed=seed, mu=MU)
+    fc, nonfc = [], []
+    for i in range(CANDIDATES):
+        if len(fc) >= FC and len(nonfc) >= NONFC:
+            break
+        s = certified_solve(
+            g.contacts[i],
+            g.normals[i],
+            com,
+            mu=MU,
+            norm=norm,
+            torque_scale=lam,
+            torsion=torsion,
+            tol=TOL,
+        )
+        if s.upper == 0.0 and len(nonfc) < NONFC:
+            nonfc.append(i)
+        elif s.upper > 0 and s.upper - s.lower <= GAPS.get(name, GAP) * s.upper and len(fc) < FC:
+            fc.append((i, s.lower, s.upper))
+    idx = [i for i, _, _ in fc]
+    return {
+        "contacts": g.contacts[idx],
+        "normals": g.normals[idx],
+        "q_lower": np.array([lo for _, lo, _ in fc]),
+        "q_upper": np.array([up for _, _, up in fc]),
+        "nonfc_contacts": g.contacts[nonfc],
+        "nonfc_normals": g.normals[nonfc],
+        "com": com,
+        "mu": np.float64(MU),
+        "torque_scale": np.float64(lam),
+        "norm": np.str_(norm),
+        "contact_model": np.str_(model),
+        "torsion": np.float64(torsion),
+    }
+
+
+def main(names: list[str]) -> None:
+    for name in names or list(SETS):
+        t0 = time.perf_counter()
+        data = build(name)
+        np.savez_compressed(HERE / f"{name}.npz", **data)
+        gap = np.max((data["q_upper"] - data["q_lower"]) / data["q_upper"])
+        print(
+            f"{name}: {len(data['q_upper'])} FC (largest gap {gap:.1e}), "
+            f"{len(data['nonfc_contacts'])} non-FC, {time.perf_counter() - t0:.0f} s",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
