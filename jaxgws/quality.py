@@ -69,7 +69,7 @@ class SolverOptions(NamedTuple):
     merge_at: tuple[int, ...] = (10, 15, 20, 25)
     merge_distance: float = 1e-4
     polish_candidates: int = 3
-    polish_thresholds: tuple[float, ...] = (0.3, 0.1, 0.03)
+    polish_thresholds: tuple[float, ...] = (0.3, 0.1, 0.03, 0.003)
     polish_iterations: int = 6
     force_closure_tol: float = 1e-12
 

@@ -16,11 +16,16 @@ import pathlib
 import sys
 import time
 
-import numpy as np
+import jax
 
-from jaxgws.mesh import load_mesh
-from jaxgws.reference import certified_solve
-from jaxgws.sampling import sample_grasps
+# Without x64 the reference would see the grasps rounded to float32.
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from jaxgws.mesh import load_mesh  # noqa: E402
+from jaxgws.reference import certified_solve  # noqa: E402
+from jaxgws.sampling import sample_grasps  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 MU = 0.3
