@@ -585,6 +585,11 @@ def _padding(size: int, parts: int) -> tuple[np.ndarray | None, np.ndarray, np.n
     return _layout(size, share, parts)
 
 
+# Jitted so that an eager grad or vmap compiles the solver as one program (under a caller's jit
+# it is inlined): run op by op, its loops would compile and dispatch one by one.
+_inlined = jax.jit(_on_devices, static_argnames=("norm", "soft", "options", "devices"))
+
+
 def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, devices: tuple):
     """``(q, u, closure)`` of a flat batch under ``jit``/``grad``/``vmap``: the solver program
     inlined into the caller's, under ``stop_gradient``, and ``h(u*)`` re-evaluated differentiably."""
@@ -598,7 +603,7 @@ def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, d
     # The barrier keeps the caller's operations on the inputs out of the solver's fusions and
     # the padding mask from being folded in, so that the program computes what it does eagerly.
     solve, valid = jax.lax.optimization_barrier((solve, jnp.asarray(valid)))
-    u = _on_devices(solve, valid, norm, soft, options, devices)
+    u = _inlined(solve, valid, norm, soft, options, devices)
     if held is not None:
         u = u[held]
     if len(devices) > 1:  # the value and its gradient along the batch too, not on every device
