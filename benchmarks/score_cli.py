@@ -57,8 +57,8 @@ def main() -> int:
     sys.path.insert(0, str(ROOT))
     import numpy as np
 
-    from jaxgws.mesh import load_mesh
-    from jaxgws.sampling import sample_grasps
+    from jaxgws.geometry.mesh import load_mesh
+    from jaxgws.geometry.sampling import sample_grasps
 
     work = pathlib.Path(tempfile.mkdtemp(prefix="jaxgws_bench_"))
     mesh = load_mesh(args.object)

@@ -94,10 +94,10 @@ def main() -> int:
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from jaxgws.grasp_files import write_grasps
-    from jaxgws.mesh import bundled_objects, load_mesh
+    from jaxgws.geometry.mesh import bundled_objects, load_mesh
+    from jaxgws.geometry.sampling import sample_grasps
+    from jaxgws.io import write_grasps
     from jaxgws.quality import compile_for, quality
-    from jaxgws.sampling import sample_grasps
 
     work = pathlib.Path(tempfile.mkdtemp(prefix="jaxgws_dataset_"))
     cache = str(work / "xla")

@@ -5,7 +5,7 @@ For each object (banana 3 contacts, power drill 4, bleach cleanser 5; mu = 0.3, 
 - **synthesis**: ``jaxgws.synthesis.optimize`` from ``batch`` uniform random starts for ``steps``
   steps; share of grasps that end force closure, median and best exact Q (re-scored with
   ``jaxgws.quality.ferrari_canny``), wall time (compilation included, and reported apart).
-- **sampling**: ``batch * steps`` antipodal candidates (``jaxgws.sampling.sample_grasps``), every
+- **sampling**: ``batch * steps`` antipodal candidates (``jaxgws.geometry.sampling.sample_grasps``), every
   one scored with the exact ``ferrari_canny``; the best exact Q among them. (Scoring them all
   exactly costs less than the optimisation; earlier runs screened with the surrogate and re-scored
   only its top ``batch``, which missed the best samples where the screen overestimates Q.)
@@ -33,9 +33,9 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxgws.mesh import load_mesh  # noqa: E402
+from jaxgws.geometry.mesh import load_mesh  # noqa: E402
+from jaxgws.geometry.sampling import sample_grasps  # noqa: E402
 from jaxgws.quality import ferrari_canny  # noqa: E402
-from jaxgws.sampling import sample_grasps  # noqa: E402
 from jaxgws.synthesis import optimize  # noqa: E402
 from jaxgws.xla_options import options_for  # noqa: E402
 

@@ -20,11 +20,11 @@ nothing else imports torch).
 import importlib
 
 from jaxgws.dataset import score_dataset
+from jaxgws.geometry.mesh import ObjectMesh, bundled_objects, load_mesh
+from jaxgws.geometry.sampling import SampledGrasps, sample_grasps
 from jaxgws.grasp import Grasp, make_grasp
-from jaxgws.mesh import ObjectMesh, bundled_objects, load_mesh
 from jaxgws.quality import QualityResult, SolverOptions, ferrari_canny, quality
 from jaxgws.resist import ResistResult, resist
-from jaxgws.sampling import SampledGrasps, sample_grasps
 from jaxgws.support import support_value
 
 _LAZY = ("cbf", "conic", "plot", "reference", "sharding", "synthesis", "surrogate")

@@ -1,7 +1,7 @@
 """Gradient-based grasp synthesis: an optax loop that moves contacts on a mesh to raise Q.
 
 Each of ``batch`` grasps starts from area-uniform random contacts
-(:func:`jaxgws.sampling.sample_grasps`), and every step of one ``lax.scan`` under ``jit``:
+(:func:`jaxgws.geometry.sampling.sample_grasps`), and every step of one ``lax.scan`` under ``jit``:
 
 1. refines ``K`` tracked minimising directions of the signed surrogate ``s`` for the current
    contacts (a few Adam steps each, :func:`jaxgws.surrogate.track`, under ``stop_gradient``);
@@ -11,14 +11,14 @@ Each of ``batch`` grasps starts from area-uniform random contacts
    small positive values for grasps whose Q is 0, and the loop would stall there;
 2. takes the envelope (Danskin) gradient of ``S = s(u*)`` at the best tracked direction with
    respect to the contacts (:func:`jaxgws.surrogate.envelope_value`), the normals following them
-   (barycentric vertex normals, :func:`jaxgws.surface.interpolated_normal`); ``S = Q`` on force-closure grasps and ``S < 0``
+   (barycentric vertex normals, :func:`jaxgws.geometry.surface.interpolated_normal`); ``S = Q`` on force-closure grasps and ``S < 0``
    (minus the distance of the origin to the hull of the cone bases) otherwise, so grasps that start
    outside force closure are pulled into it (:mod:`jaxgws.surrogate`);
 3. normalises that gradient per grasp (Q varies over orders of magnitude between and along runs),
    adds the gradients of the optional hinge penalties (``min_distance``, ``region``), projects onto
    each contact's tangent plane, lets the optax optimiser turn it into an update, projects and
    clips the update (one median edge length per step) and walks back onto the surface with an
-   exact closest-point query over neighbouring triangles (:func:`jaxgws.surface.project`).
+   exact closest-point query over neighbouring triangles (:func:`jaxgws.geometry.surface.project`).
 
 Between chunks, at ``restarts`` evenly spaced steps, the worst quarter of the batch restarts from
 jittered copies of the best grasps (:func:`_restart`). At the end every grasp is re-scored with the
@@ -36,9 +36,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxgws.geometry.surface import (
+    SurfaceArrays,
+    face_normal,
+    interpolated_normal,
+    project,
+    surface_arrays,
+)
 from jaxgws.grasp import CONTACT_MODELS, NORMS, Grasp, check_option
 from jaxgws.quality import SolverOptions, ferrari_canny, solve_direction
-from jaxgws.surface import SurfaceArrays, face_normal, interpolated_normal, project, surface_arrays
 from jaxgws.surrogate import (
     TrackState,
     descend,
@@ -397,7 +403,7 @@ def _in_region(points: np.ndarray, kind: str, a: np.ndarray, b: np.ndarray, tol:
 
 def _initial_contacts(mesh, n_contacts, batch, seed, kind, a, b):
     """Uniform random starts; with a region, contacts inside it where the surface allows."""
-    from jaxgws.sampling import sample_grasps
+    from jaxgws.geometry.sampling import sample_grasps
 
     if kind == "none":
         s = sample_grasps(mesh, n_contacts, batch, method="uniform", seed=seed)
@@ -466,7 +472,7 @@ def optimize(
     """Optimise ``batch`` grasps of ``n_contacts`` contacts on ``mesh`` to maximise Q.
 
     Args:
-      mesh: a :class:`jaxgws.mesh.ObjectMesh` (or anything :func:`jaxgws.mesh.load_mesh` takes).
+      mesh: a :class:`jaxgws.geometry.mesh.ObjectMesh` (or anything :func:`jaxgws.geometry.mesh.load_mesh` takes).
       n_contacts: contacts per grasp (>= 2).
       batch, steps: grasps optimised in parallel and optimisation steps.
       mu, norm, torque_scale: friction coefficient, ``"linf"`` or ``"l1"``, torque scale (1/m).
@@ -507,7 +513,7 @@ def optimize(
     Returns:
       :class:`SynthesisResult` (NumPy arrays).
     """
-    from jaxgws.mesh import ObjectMesh, load_mesh
+    from jaxgws.geometry.mesh import ObjectMesh, load_mesh
 
     if not isinstance(mesh, ObjectMesh):
         mesh = load_mesh(mesh)

@@ -14,9 +14,10 @@ import sys
 import numpy as np
 import pytest
 
-from jaxgws import cli, grasp_files
-from jaxgws.mesh import load_mesh
-from jaxgws.sampling import sample_grasps
+import jaxgws.io as grasp_files
+from jaxgws import cli
+from jaxgws.geometry.mesh import load_mesh
+from jaxgws.geometry.sampling import sample_grasps
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 MU = 0.3
@@ -268,7 +269,7 @@ def test_user_errors_stop_before_any_work(tmp_path, banana, grasps, capsys, monk
         raise AssertionError("work started before the options were checked")
 
     monkeypatch.setattr(cli, "read_grasps", no_work)
-    monkeypatch.setattr("jaxgws.mesh.load_mesh", no_work)
+    monkeypatch.setattr("jaxgws.geometry.mesh.load_mesh", no_work)
     score = ["score", src, "--quiet"]
     r = tmp_path / "r.npz"
     cases = [

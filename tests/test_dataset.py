@@ -14,9 +14,9 @@ import pytest
 pytest.importorskip("pyarrow")
 
 from jaxgws import cli, dataset  # noqa: E402
-from jaxgws.grasp_files import write_grasps  # noqa: E402
-from jaxgws.mesh import load_mesh  # noqa: E402
-from jaxgws.sampling import sample_grasps  # noqa: E402
+from jaxgws.geometry.mesh import load_mesh  # noqa: E402
+from jaxgws.geometry.sampling import sample_grasps  # noqa: E402
+from jaxgws.io import write_grasps  # noqa: E402
 
 BLOCK = 8
 MU = 0.3

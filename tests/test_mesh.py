@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from jaxgws.mesh import ObjectMesh, bundled_objects, load_mesh
+from jaxgws.geometry.mesh import ObjectMesh, bundled_objects, load_mesh
 
 
 @pytest.fixture(scope="module")

@@ -56,7 +56,7 @@ def test_plot_grasp_tuple_mesh_no_cones(tmp_path, banana, grasp):
 
 
 def test_plot_grasp_object_mesh(tmp_path, grasp):
-    mesh_module = pytest.importorskip("jaxgws.mesh")
+    mesh_module = pytest.importorskip("jaxgws.geometry.mesh")
     mesh = mesh_module.load_mesh("011_banana")
     contacts, normals, _, _ = grasp
     fig = plot.plot_grasp(mesh, contacts, normals, mu=0.5)

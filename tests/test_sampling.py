@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from jaxgws.mesh import load_mesh
-from jaxgws.sampling import barycentric_normals, cast_rays, sample_grasps
+from jaxgws.geometry.mesh import load_mesh
+from jaxgws.geometry.sampling import barycentric_normals, cast_rays, sample_grasps
 
 
 @pytest.fixture(scope="module")

@@ -69,9 +69,9 @@ _TWO_DEVICES = textwrap.dedent(
     import jax, numpy as np
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
-    from jaxgws.mesh import load_mesh
+    from jaxgws.geometry.mesh import load_mesh
     from jaxgws.quality import SolverOptions, _engine, compile_for, quality
-    from jaxgws.sampling import sample_grasps
+    from jaxgws.geometry.sampling import sample_grasps
     from jaxgws.sharding import _shard_map, sharded
     from jaxgws.xla_options import cpu_options
     from test_sharding import _batch, _support_fn

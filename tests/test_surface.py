@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from jaxgws.mesh import load_mesh
-from jaxgws.surface import (
+from jaxgws.geometry.mesh import load_mesh
+from jaxgws.geometry.surface import (
     closest_point_mesh,
     closest_point_triangle,
     interpolated_normal,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from jaxgws.mesh import load_mesh
+from jaxgws.geometry.mesh import load_mesh
 from jaxgws.reference import certified_q
 from jaxgws.synthesis import SynthesisResult, optimize
 

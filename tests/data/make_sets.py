@@ -23,9 +23,9 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from jaxgws.mesh import load_mesh  # noqa: E402
+from jaxgws.geometry.mesh import load_mesh  # noqa: E402
+from jaxgws.geometry.sampling import sample_grasps  # noqa: E402
 from jaxgws.reference import certified_solve  # noqa: E402
-from jaxgws.sampling import sample_grasps  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 MU = 0.3

@@ -1,7 +1,7 @@
 """Scoring grasp datasets: many files, in this process or over a Ray cluster, resumable.
 
 :func:`score_dataset` takes grasp files (paths, directories, glob patterns; the formats of
-:mod:`jaxgws.grasp_files`) and writes a Parquet dataset: a folder of ``part-*.parquet`` files
+:mod:`jaxgws.io`) and writes a Parquet dataset: a folder of ``part-*.parquet`` files
 with one row per grasp, columns ``file`` (the input path as given), ``row`` (the grasp's index in
 its file), ``q`` and ``force_closure``.
 
@@ -39,7 +39,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxgws.grasp_files import (
+from jaxgws.io import (
     GRASP_SUFFIXES,
     GraspFile,
     GraspFileError,
@@ -449,7 +449,7 @@ def _ray_init(address: str | None, workers: int | None) -> bool:
     if address is None and workers is not None:
         kwargs["num_cpus"] = workers
     # Workers must import this jaxgws (a checkout on PYTHONPATH too).
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     path = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
     if address is None:
         kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": path}}
@@ -518,7 +518,7 @@ def score_dataset(
 
     Args:
       inputs: grasp files, directories of them, or glob patterns (``.npz``, ``.npy``, ``.csv``,
-        ``.parquet``; see :mod:`jaxgws.grasp_files`).
+        ``.parquet``; see :mod:`jaxgws.io`).
       output: the result folder (created): ``part-*.parquet`` files with columns ``file``,
         ``row``, ``q``, ``force_closure``; read it with :func:`read_results`.
       mu, com: override the files' friction coefficient / centre of mass (a file without a com
@@ -685,7 +685,7 @@ def run_cli(args) -> int:
     com = args.com
     torque_scale: Any = args.torque_scale
     if args.mesh is not None:
-        from jaxgws.mesh import load_mesh
+        from jaxgws.geometry.mesh import load_mesh
 
         try:
             mesh = load_mesh(args.mesh)

@@ -49,7 +49,7 @@ _LIGHT = np.array([0.4, -0.5, 0.77]) / np.linalg.norm([0.4, -0.5, 0.77])
 def mesh_arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray]:
     """``(vertices (V, 3) float, faces (F, 3) int)`` of a mesh-like object.
 
-    Accepts a ``jaxgws.mesh.ObjectMesh``, a ``trimesh.Trimesh`` (anything with ``.vertices`` and
+    Accepts a ``jaxgws.geometry.mesh.ObjectMesh``, a ``trimesh.Trimesh`` (anything with ``.vertices`` and
     ``.faces``) or a ``(vertices, faces)`` tuple.
 
     Raises:
@@ -303,7 +303,7 @@ def plot_grasp(
     """Draw a grasp on its object: mesh, contact points, inward normals and friction cones.
 
     Args:
-      mesh: a ``jaxgws.mesh.ObjectMesh``, a ``trimesh.Trimesh`` or a ``(vertices, faces)`` tuple.
+      mesh: a ``jaxgws.geometry.mesh.ObjectMesh``, a ``trimesh.Trimesh`` or a ``(vertices, faces)`` tuple.
         It is decimated to at most ``MAX_FACES`` faces for drawing.
       contacts: ``(n, 3)`` contact points (m).
       normals: ``(n, 3)`` inward normals; each is drawn as an arrow ending at its contact.

@@ -191,7 +191,7 @@ def surface_arrays(mesh: Any, *, k: int = 32, dtype: Any = None) -> SurfaceArray
 
     Args:
       mesh: an object with ``vertices``, ``faces``, ``vertex_normals`` and ``face_normals``
-        (outward, as trimesh and :class:`jaxgws.mesh.ObjectMesh` give them).
+        (outward, as trimesh and :class:`jaxgws.geometry.mesh.ObjectMesh` give them).
       k: candidates per face: the face itself, every face sharing a vertex with it, then the
         nearest faces by centroid, ``k`` in all (the vertex ring is kept even if longer than ``k``
         would allow, so ``K >= k``).

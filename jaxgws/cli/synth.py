@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", not args.float32)
     from tqdm.auto import tqdm
 
-    from jaxgws.mesh import load_mesh
+    from jaxgws.geometry.mesh import load_mesh
     from jaxgws.synthesis import optimize
 
     try:
@@ -229,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
 
     score = np.where(res.feasible, res.q, -1.0)
     order = np.argsort(-score, kind="stable")[: args.keep]
-    from jaxgws.grasp_files import atomic_write
+    from jaxgws.io import atomic_write
 
     arrays = dict(
         contacts=res.contacts[order],

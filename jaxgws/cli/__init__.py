@@ -17,7 +17,7 @@ Keep module-level imports of such modules light (import JAX inside ``run``): the
 User errors (bad files, bad options, an output path that cannot be written) print one line
 ``jaxgws: error: ...`` and exit with status 2, without a traceback, before any work is done.
 
-Grasp and result files are read and written by :mod:`jaxgws.grasp_files` (formats there).
+Grasp and result files are read and written by :mod:`jaxgws.io` (formats there).
 Command-line values win over values stored in the file (``--com`` / ``--mesh`` over ``com``,
 ``--mu`` over ``mu``); ``mu`` defaults to 0.3.
 """
@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxgws.grasp_files import (
+from jaxgws.io import (
     RESULT_SUFFIXES,
     GraspFileError,
     atomic_write,
@@ -51,7 +51,7 @@ from jaxgws.grasp_files import (
     write_results,
 )
 
-EXTENSIONS = ("jaxgws.cli_synth",)
+EXTENSIONS = ("jaxgws.cli.synth",)
 DEFAULT_MU = 0.3
 FORMATS = """grasp files (k grasps of n contacts, normals pointing INTO the object):
   .npz  arrays contacts, normals (k, n, 3); optional com (3,) or (k, 3), mu () or (k,)
@@ -211,7 +211,7 @@ def check_number(
 
 
 def check_output(path: str, what: str = "the output") -> None:
-    """The output path's checks (:func:`jaxgws.grasp_files.check_writable`) as a user error."""
+    """The output path's checks (:func:`jaxgws.io.check_writable`) as a user error."""
     try:
         check_writable(path, what)
     except GraspFileError as err:
@@ -481,7 +481,7 @@ def run_score(args: argparse.Namespace) -> int:
 
     mesh = None
     if args.mesh is not None:
-        from jaxgws.mesh import load_mesh
+        from jaxgws.geometry.mesh import load_mesh
 
         try:
             mesh = load_mesh(args.mesh)
@@ -629,8 +629,8 @@ def _configure_sample(p: argparse.ArgumentParser) -> None:
     "sample", "sample candidate grasps on a mesh, in the format `score` reads", _configure_sample
 )
 def run_sample(args: argparse.Namespace) -> int:
-    from jaxgws.mesh import load_mesh
-    from jaxgws.sampling import sample_grasps
+    from jaxgws.geometry.mesh import load_mesh
+    from jaxgws.geometry.sampling import sample_grasps
 
     check_suffix(args.output, (".npz", ".csv"), "a grasp output")
     if args.contacts < 2 or args.count < 1:
@@ -691,8 +691,8 @@ def _configure_demo(p: argparse.ArgumentParser) -> None:
 @command("demo", "sample, score and plot grasps on a bundled object", _configure_demo)
 def run_demo(args: argparse.Namespace) -> int:
     _setup_devices(args)
-    from jaxgws.mesh import load_mesh
-    from jaxgws.sampling import sample_grasps
+    from jaxgws.geometry.mesh import load_mesh
+    from jaxgws.geometry.sampling import sample_grasps
 
     if args.contacts < 2 or args.count < 1:
         raise CliError("--contacts must be >= 2 and --count >= 1")

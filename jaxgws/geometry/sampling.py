@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from jaxgws.mesh import ObjectMesh
+from jaxgws.geometry.mesh import ObjectMesh
 
 METHODS = ("uniform", "antipodal")
 NORMAL_KINDS = ("face", "vertex")
