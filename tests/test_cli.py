@@ -14,6 +14,7 @@ import sys
 import numpy as np
 import pytest
 
+import jaxgws.cli.score as cli_score
 import jaxgws.io as grasp_files
 from jaxgws import cli
 from jaxgws.geometry.mesh import load_mesh
@@ -88,7 +89,9 @@ def test_sample_then_score_npz(tmp_path, banana, grasps, expected):
 
 
 def test_score_csv_round_trip(tmp_path, banana, grasps, expected):
-    cli.write_grasps(str(tmp_path / "g.csv"), grasps.contacts, grasps.normals, banana.com, MU)
+    grasp_files.write_grasps(
+        str(tmp_path / "g.csv"), grasps.contacts, grasps.normals, banana.com, MU
+    )
     header = (tmp_path / "g.csv").read_text().splitlines()[0]
     assert header.startswith("p0x,p0y,p0z,n0x,n0y,n0z,p1x")
     run = _run("score", "g.csv", "--mesh", "011_banana", "--mu", MU, "--chunk", 12, "-o", "r.csv",
@@ -143,7 +146,7 @@ def _error(capsys, *args):
 def test_bad_files_give_clear_messages(tmp_path, grasps, capsys):
     out = tmp_path / "r.npz"
     csv = tmp_path / "g.csv"
-    cli.write_grasps(str(csv), grasps.contacts[:3], grasps.normals[:3], np.zeros(3), MU)
+    grasp_files.write_grasps(str(csv), grasps.contacts[:3], grasps.normals[:3], np.zeros(3), MU)
     lines = csv.read_text().splitlines()
 
     bad = tmp_path / "bad_value.csv"
@@ -208,7 +211,7 @@ def test_npy_layouts_read_the_same(tmp_path, grasps):
     table["contacts"], table["normals"] = grasps.contacts, grasps.normals
     np.save(rec, table)
     for path in (flat, rec):
-        g = cli.read_grasps(str(path))
+        g = grasp_files.read_grasps(str(path))
         np.testing.assert_array_equal(g.contacts, grasps.contacts)
         np.testing.assert_array_equal(g.normals, grasps.normals)
 
@@ -268,7 +271,7 @@ def test_user_errors_stop_before_any_work(tmp_path, banana, grasps, capsys, monk
     def no_work(*args, **kwargs):
         raise AssertionError("work started before the options were checked")
 
-    monkeypatch.setattr(cli, "read_grasps", no_work)
+    monkeypatch.setattr(cli_score, "read_grasps", no_work)
     monkeypatch.setattr("jaxgws.geometry.mesh.load_mesh", no_work)
     score = ["score", src, "--quiet"]
     r = tmp_path / "r.npz"
@@ -319,10 +322,10 @@ def test_interrupted_first_chunk_leaves_nothing_that_blocks_a_rerun(
     def stand_in(contacts, *args, **kwargs):  # the solver is not what this test is about
         return np.full(len(contacts), 0.5), np.ones(len(contacts), bool)
 
-    monkeypatch.setattr(cli, "make_scorer", lambda *a: interrupted)
+    monkeypatch.setattr(cli_score, "make_scorer", lambda *a: interrupted)
     assert cli.main(["score", str(src), "-o", str(out), "--quiet"]) == 130
     assert not (tmp_path / "r.npz.partial").exists()  # no chunk finished: nothing to resume
-    monkeypatch.setattr(cli, "make_scorer", lambda *a: stand_in)
+    monkeypatch.setattr(cli_score, "make_scorer", lambda *a: stand_in)
     assert cli.main(["score", str(src), "-o", str(out), "--quiet"]) == 0
     assert out.exists() and not (tmp_path / "r.npz.partial").exists()
 

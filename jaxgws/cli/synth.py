@@ -6,18 +6,25 @@ writes ``best.npz`` (the ``--keep`` best grasps: ``contacts``, ``normals`` ``(k,
 ``faces``, ``q``, ``force_closure``, ``com``, ``mu``, ``torque_scale``, ``norm``, ``mesh``; readable
 by ``jaxgws score``), ``best.png`` (the best grasp on the mesh) and ``best_q.png`` (the
 optimisation curves). JAX is imported inside :func:`run` only, so ``jaxgws --help`` stays fast.
-
-Registered with :func:`jaxgws.cli.command` when ``jaxgws.cli`` loads its extensions; also usable
-on its own through :func:`add_parser` and :func:`run`.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 import numpy as np
+
+from jaxgws.cli.common import (
+    CliError,
+    Command,
+    check_number,
+    check_output,
+    contact_model_args,
+    load_mesh_arg,
+    progress,
+    say,
+)
 
 HELP = "optimise grasps on a mesh surface by gradient ascent on Q"
 
@@ -74,133 +81,73 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``synth`` to an argparse ``subparsers`` object and return its parser."""
-    p = subparsers.add_parser("synth", help=HELP, description=HELP)
-    configure(p)
-    p.set_defaults(_run=run)
-    return p
+def _figure_paths(output: str) -> list[str]:
+    stem = output[: -len(".npz")]
+    return [f"{stem}.png", f"{stem}_q.png"]
 
 
-class _UserError(Exception):
-    pass
-
-
-def _error(message: str) -> Exception:
-    try:
-        from jaxgws.cli import CliError
-    except ImportError:  # pragma: no cover - cli.py always ships with the package
-        return _UserError(message)
-    return CliError(message)
-
-
-def _save_png(fig, path: str) -> None:
-    try:
-        from jaxgws.plot import save_figure
-    except ImportError:
-        fig.savefig(path, dpi=100)
-    else:
-        save_figure(fig, path)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-
-
-def _plots(mesh, res, best: int, mu: float, stem: str) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from jaxgws import plot
-
-    q = float(res.q[best])
-    fig = plot.plot_grasp(
-        mesh,
-        res.contacts[best],
-        res.normals[best],
-        mu=mu,
-        title=f"{mesh.name}: best of {len(res.q)}, Q = {q:.3g}",
-    )
-    paths = [f"{stem}.png", f"{stem}_q.png"]
-    _save_png(fig, paths[0])
-    _save_png(plot.plot_q_curves(res.q_history), paths[1])
-    return paths
-
-
-def _check_args(args: argparse.Namespace) -> tuple[str, float]:
-    """Every option checked before any work; returns ``(contact_model, torsion)``."""
-    from jaxgws.cli import check_number, check_output, contact_model_args
-
+def _check_counts(args: argparse.Namespace) -> None:
     if args.contacts < 2:
-        raise _error(f"--contacts must be >= 2, got {args.contacts}")
+        raise CliError(f"--contacts must be >= 2, got {args.contacts}")
     for name in ("batch", "steps", "keep", "reseed_starts"):
         if getattr(args, name) < 1:
-            raise _error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+            raise CliError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("exact_every", "restarts"):
         if getattr(args, name) < 0:
-            raise _error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    check_number("--mu", args.mu, above=0.0)
-    check_number("--torque-scale", args.torque_scale, minimum=0.0)
-    check_number("--min-distance", args.min_distance, minimum=0.0)
-    if args.lr is not None:
-        check_number("--lr", args.lr, above=0.0)
+            raise CliError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+
+
+def _check_region(args: argparse.Namespace) -> None:
     for name, values in (("--box", args.box), ("--sphere", args.sphere)):
         for v in values or ():
             check_number(name, v)
     if args.box is not None and not all(
         a < b for a, b in zip(args.box[:3], args.box[3:], strict=True)
     ):
-        raise _error("--box: each lower corner coordinate must be below the upper one")
+        raise CliError("--box: each lower corner coordinate must be below the upper one")
     if args.sphere is not None:
         check_number("--sphere radius", args.sphere[3], above=0.0)
+
+
+def _check_args(args: argparse.Namespace) -> tuple[str, float]:
+    """Every option checked before any work; returns ``(contact_model, torsion)``."""
+    _check_counts(args)
+    check_number("--mu", args.mu, above=0.0)
+    check_number("--torque-scale", args.torque_scale, minimum=0.0)
+    check_number("--min-distance", args.min_distance, minimum=0.0)
+    if args.lr is not None:
+        check_number("--lr", args.lr, above=0.0)
+    _check_region(args)
     model = contact_model_args(args)
     if not args.output.endswith(".npz"):
-        raise _error(f"--output must end in .npz, got {args.output}")
+        raise CliError(f"--output must end in .npz, got {args.output}")
     check_output(args.output)
-    if not args.no_plot:
-        stem = args.output[: -len(".npz")]
-        for path in (f"{stem}.png", f"{stem}_q.png"):
-            check_output(path, "a figure")
+    for path in () if args.no_plot else _figure_paths(args.output):
+        check_output(path, "a figure")
     return model
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run ``synth``; returns the exit status."""
-    contact_model, torsion = _check_args(args)
-    region = None
+def _region(args: argparse.Namespace):
+    """The reachable region as :func:`jaxgws.synthesis.optimize` takes it, or None."""
     if args.box is not None:
-        region = (np.array(args.box[:3]), np.array(args.box[3:]))
-    elif args.sphere is not None:
-        region = (np.array(args.sphere[:3]), float(args.sphere[3]))
+        return (np.array(args.box[:3]), np.array(args.box[3:]))
+    if args.sphere is not None:
+        return (np.array(args.sphere[:3]), float(args.sphere[3]))
+    return None
 
-    import jax
 
-    jax.config.update("jax_enable_x64", not args.float32)
-    from tqdm.auto import tqdm
-
-    from jaxgws.geometry.mesh import load_mesh
+def _optimize(args: argparse.Namespace, mesh, model: tuple[str, float]):
+    """Run the optimiser with a progress bar; its result."""
     from jaxgws.synthesis import optimize
 
-    try:
-        mesh = load_mesh(args.mesh)
-    except ValueError as err:
-        raise _error(str(err)) from err
-
-    bar = tqdm(
-        total=args.steps,
-        unit="step",
-        file=sys.stderr,
-        disable=args.quiet,
-        dynamic_ncols=True,
-        desc=f"synth {mesh.name}",
-    )
+    bar = progress(args, args.steps, "step", tty_only=False, desc=f"synth {mesh.name}")
 
     def callback(done: int, values: np.ndarray) -> None:
         bar.set_postfix(fc=f"{np.mean(values > 0):.0%}", best=f"{np.max(values):.3g}")
         bar.update(done - bar.n)
 
-    start = time.perf_counter()
     try:
-        res = optimize(
+        return optimize(
             mesh,
             args.contacts,
             batch=args.batch,
@@ -210,10 +157,10 @@ def run(args: argparse.Namespace) -> int:
             lr=args.lr,
             seed=args.seed,
             torque_scale=args.torque_scale,
-            contact_model=contact_model,
-            torsion=torsion,
+            contact_model=model[0],
+            torsion=model[1],
             min_distance=args.min_distance,
-            region=region,
+            region=_region(args),
             normals=args.normals,
             exact_every=args.exact_every,
             reseed_starts=args.reseed_starts,
@@ -222,13 +169,13 @@ def run(args: argparse.Namespace) -> int:
             callback=callback,
         )
     except ValueError as err:
-        raise _error(str(err)) from err
+        raise CliError(str(err)) from err
     finally:
         bar.close()
-    elapsed = time.perf_counter() - start
 
-    score = np.where(res.feasible, res.q, -1.0)
-    order = np.argsort(-score, kind="stable")[: args.keep]
+
+def _write_best(args: argparse.Namespace, mesh, res, order: np.ndarray, model) -> None:
+    """The ``--keep`` best grasps, with what ``jaxgws score`` needs to read them back."""
     from jaxgws.io import atomic_write
 
     arrays = dict(
@@ -242,29 +189,48 @@ def run(args: argparse.Namespace) -> int:
         mu=np.float64(args.mu),
         torque_scale=np.float64(args.torque_scale),
         norm=np.array(args.norm),
-        contact_model=np.array(contact_model),
-        torsion=np.float64(torsion),
+        contact_model=np.array(model[0]),
+        torsion=np.float64(model[1]),
         mesh=np.array(mesh.name),
     )
     atomic_write(args.output, lambda fh: np.savez(fh, **arrays))
+
+
+def _write_figures(args: argparse.Namespace, mesh, res, best: int) -> list[str]:
+    from jaxgws import plot
+
+    title = f"{mesh.name}: best of {len(res.q)}, Q = {float(res.q[best]):.3g}"
+    grasp = plot.plot_grasp(mesh, res.contacts[best], res.normals[best], mu=args.mu, title=title)
+    paths = _figure_paths(args.output)
+    plot.save_figure(grasp, paths[0])
+    plot.save_figure(plot.plot_q_curves(res.q_history), paths[1])
+    return paths
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``synth``; returns the exit status."""
+    model = _check_args(args)
+    import jax
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    mesh = load_mesh_arg(args.mesh)
+    start = time.perf_counter()
+    res = _optimize(args, mesh, model)
+    elapsed = time.perf_counter() - start
+    # Infeasible grasps (outside the region, too close together) rank below every feasible one.
+    order = np.argsort(-np.where(res.feasible, res.q, -1.0), kind="stable")[: args.keep]
+    _write_best(args, mesh, res, order, model)
     written = [args.output]
     if not args.no_plot:
-        stem = args.output[: -len(".npz")]
-        written += _plots(mesh, res, int(order[0]), args.mu, stem)
-    if not args.quiet:
-        print(
-            f"{mesh.name}: {args.batch} grasps x {args.steps} steps in {elapsed:.1f} s; "
-            f"force closure {res.force_closure.mean():.0%}, median Q {np.median(res.q):.4g}, "
-            f"best Q {res.q[order[0]]:.4g}",
-            file=sys.stderr,
-        )
-        print("wrote " + ", ".join(written), file=sys.stderr)
+        written += _write_figures(args, mesh, res, int(order[0]))
+    say(
+        args,
+        f"{mesh.name}: {args.batch} grasps x {args.steps} steps in {elapsed:.1f} s; "
+        f"force closure {res.force_closure.mean():.0%}, median Q {np.median(res.q):.4g}, "
+        f"best Q {res.q[order[0]]:.4g}",
+        "wrote " + ", ".join(written),
+    )
     return 0
 
 
-try:  # register with the jaxgws CLI when it is importable (it imports this module itself)
-    from jaxgws.cli import command as _command
-except ImportError:  # pragma: no cover
-    pass
-else:
-    _command("synth", HELP, configure)(run)
+COMMAND = Command("synth", HELP, configure, run)
