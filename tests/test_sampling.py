@@ -5,7 +5,8 @@ import pytest
 import trimesh
 
 from jaxgws.geometry.mesh import load_mesh
-from jaxgws.geometry.sampling import barycentric_normals, cast_rays, sample_grasps
+from jaxgws.geometry.rays import cast_rays
+from jaxgws.geometry.sampling import barycentric_normals, sample_grasps
 
 
 @pytest.fixture(scope="module")
