@@ -14,7 +14,7 @@ from matplotlib.figure import Figure  # noqa: E402
 
 from jaxgws import plot  # noqa: E402
 
-YCB = pathlib.Path(plot.__file__).parent / "data" / "ycb"
+YCB = pathlib.Path(plot.__file__).parents[1] / "data" / "ycb"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
