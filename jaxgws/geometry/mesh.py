@@ -151,6 +151,35 @@ def load_mesh(
     import trimesh
 
     name, tm, where = _resolve(source)
+    vertices, faces = _checked_arrays(tm, where)
+    triangles = vertices[faces]
+    cross = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    areas = 0.5 * np.linalg.norm(cross, axis=1)
+    if not areas.sum() > 0:
+        raise ValueError(f"{where}: the mesh has zero surface area")
+    watertight = bool(tm.is_watertight)
+    flipped = watertight and np.einsum("fk,fk->", triangles[:, 0], cross) < 0
+    if flipped:  # closed but wound inward (negative signed volume): flip so normals point outward
+        faces = faces[:, ::-1].copy()
+        triangles, cross = vertices[faces], -cross
+        tm = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    vertex_normals, face_normals = _normals(vertices, faces, cross)
+    centre = _centre_of_mass(com, triangles, cross, areas, watertight, where)
+    return ObjectMesh(
+        name=name,
+        vertices=_frozen(vertices),
+        faces=_frozen(faces),
+        face_normals=_frozen(face_normals),
+        vertex_normals=_frozen(vertex_normals),
+        face_areas=_frozen(areas),
+        com=_frozen(centre),
+        length=_surface_gyration_radius(triangles, areas, centre),
+        trimesh=tm,
+    )
+
+
+def _checked_arrays(tm: trimesh.Trimesh, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``vertices (V, 3)`` float64 and triangle ``faces (F, 3)`` int64, checked."""
     vertices = np.asarray(tm.vertices, dtype=np.float64)
     faces = np.asarray(tm.faces, dtype=np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3:
@@ -161,60 +190,38 @@ def load_mesh(
         raise ValueError(f"{where}: vertices contain NaN or inf")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise ValueError(f"{where}: face indices out of range")
+    return vertices, faces
 
-    triangles = vertices[faces]
-    cross = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
-    areas = 0.5 * np.linalg.norm(cross, axis=1)
-    if not areas.sum() > 0:
-        raise ValueError(f"{where}: the mesh has zero surface area")
-    watertight = bool(tm.is_watertight)
-    flipped = False
-    if watertight and np.einsum("fk,fk->", triangles[:, 0], cross) < 0:
-        # Closed but wound inward (negative signed volume): flip so normals point outward.
-        faces = faces[:, ::-1].copy()
-        triangles = vertices[faces]
-        cross = -cross
-        flipped = True
-    # Area-weighted vertex normals: the face cross products already carry twice the area.
+
+def _normals(vertices, faces, cross) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit vertex normals ``(V, 3)`` (area-weighted) and face normals ``(F, 3)``."""
+    # The face cross products already carry twice the area.
     vsum = np.zeros_like(vertices)
     for k in range(3):
         np.add.at(vsum, faces[:, k], cross)
     up = np.array([0.0, 0.0, 1.0])
     vertex_normals = _unit(vsum, up)
     # Degenerate faces get the mean of their vertices' normals.
-    face_normals = _unit(cross, _unit(vertex_normals[faces].sum(axis=1), up))
+    return vertex_normals, _unit(cross, _unit(vertex_normals[faces].sum(axis=1), up))
 
-    if isinstance(com, str):
-        if com not in ("volume", "points"):
-            raise ValueError(f"com must be 'volume', 'points' or a (3,) point, got {com!r}")
-        if com == "volume" and not watertight:
-            warnings.warn(
-                f"{where} is not watertight: using the surface centroid as the centre of mass",
-                stacklevel=2,
-            )
-            com = "points"
-        if com == "volume":
-            # Signed tetrahedra from the origin (divergence theorem); exact for closed meshes.
-            vol6 = np.einsum("fk,fk->f", triangles[:, 0], cross)
-            centre = (vol6[:, None] * triangles.sum(axis=1)).sum(axis=0) / (4.0 * vol6.sum())
-        else:
-            centre = _surface_centroid(triangles, areas)
-    else:
+
+def _centre_of_mass(com, triangles, cross, areas, watertight: bool, where: str) -> np.ndarray:
+    """The ``(3,)`` centre of mass that ``com`` of :func:`load_mesh` asks for."""
+    if not isinstance(com, str):
         centre = np.asarray(com, dtype=np.float64)
         if centre.shape != (3,) or not np.all(np.isfinite(centre)):
             raise ValueError(f"com must be a finite (3,) point, got {np.asarray(com)!r}")
-
-    length = _surface_gyration_radius(triangles, areas, centre)
-    if flipped:
-        tm = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-    return ObjectMesh(
-        name=name,
-        vertices=_frozen(vertices),
-        faces=_frozen(faces),
-        face_normals=_frozen(face_normals),
-        vertex_normals=_frozen(vertex_normals),
-        face_areas=_frozen(areas),
-        com=_frozen(centre),
-        length=length,
-        trimesh=tm,
-    )
+        return centre
+    if com not in ("volume", "points"):
+        raise ValueError(f"com must be 'volume', 'points' or a (3,) point, got {com!r}")
+    if com == "volume" and not watertight:
+        warnings.warn(
+            f"{where} is not watertight: using the surface centroid as the centre of mass",
+            stacklevel=3,
+        )
+        com = "points"
+    if com == "points":
+        return _surface_centroid(triangles, areas)
+    # Signed tetrahedra from the origin (divergence theorem); exact for closed meshes.
+    vol6 = np.einsum("fk,fk->f", triangles[:, 0], cross)
+    return (vol6[:, None] * triangles.sum(axis=1)).sum(axis=0) / (4.0 * vol6.sum())
