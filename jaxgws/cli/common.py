@@ -63,6 +63,10 @@ def check_counts(args: argparse.Namespace) -> None:
         raise CliError("--contacts must be >= 2 and --count >= 1")
 
 
+def add_contacts(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--contacts", type=int, default=3, help="contacts per grasp (default 3)")
+
+
 def add_contact_model(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--contact-model",

@@ -11,6 +11,7 @@ from jaxgws.cli.common import (
     DEFAULT_MU,
     CliError,
     Command,
+    add_contacts,
     add_cpu_devices,
     check_counts,
     check_number,
@@ -27,7 +28,7 @@ HELP = "sample, score and plot grasps on a bundled object"
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--object", default="011_banana", help="bundled object id or mesh file")
-    p.add_argument("--contacts", type=int, default=3)
+    add_contacts(p)
     p.add_argument("--count", type=int, default=512)
     p.add_argument("--mu", type=float, default=DEFAULT_MU)
     p.add_argument(

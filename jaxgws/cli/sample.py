@@ -9,6 +9,7 @@ import numpy as np
 from jaxgws.cli.common import (
     DEFAULT_MU,
     Command,
+    add_contacts,
     check_counts,
     check_number,
     check_output,
@@ -24,7 +25,7 @@ _BLOCK = 10_000  # grasps sampled per call: bounds the sampler's memory, shows p
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh", required=True, help="bundled object id or mesh file")
-    p.add_argument("--contacts", type=int, default=3, help="contacts per grasp (default 3)")
+    add_contacts(p)
     p.add_argument("--count", type=int, default=1000, help="number of grasps (default 1000)")
     p.add_argument("--method", choices=("uniform", "antipodal"), default="uniform")
     p.add_argument("--normals", choices=("face", "vertex"), default="face")
