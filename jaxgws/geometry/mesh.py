@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-if TYPE_CHECKING:  # imported on first use: trimesh (and scipy) add 0.5 s to every start-up
+if TYPE_CHECKING:  # imported on first use: trimesh (and scipy) would slow every start-up
     import trimesh
 
 ArrayLike = Any

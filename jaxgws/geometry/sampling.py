@@ -101,7 +101,7 @@ def _outward_normals(mesh: ObjectMesh, faces: np.ndarray, points: np.ndarray, ki
     return barycentric_normals(mesh, faces, points)
 
 
-def _perpendiculars(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def perpendiculars(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors ``(k, 3)`` completing unit ``axis`` ``(k, 3)`` to an orthonormal frame."""
     pick = np.where(np.abs(axis[:, :1]) < 0.6, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     e1 = np.cross(axis, pick)
@@ -115,7 +115,7 @@ def _cone_directions(axis: np.ndarray, half_angle: float, rng: np.random.Generat
     cos_t = 1.0 - rng.random(k) * (1.0 - np.cos(half_angle))
     sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t**2))
     phi = rng.random(k) * 2.0 * np.pi
-    e1, e2 = _perpendiculars(axis)
+    e1, e2 = perpendiculars(axis)
     tilt = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
     return cos_t[:, None] * axis + sin_t[:, None] * tilt
 
@@ -160,7 +160,7 @@ def _spread_contacts(mesh, pairs, extra, normals, rng, engine):
     axis = pairs[:, 1] - pairs[:, 0]
     size = np.linalg.norm(axis, axis=1, keepdims=True)
     axis = np.where(size > 0, axis / np.where(size > 0, size, 1.0), [[0.0, 0.0, 1.0]])
-    e1, e2 = _perpendiculars(axis)
+    e1, e2 = perpendiculars(axis)
     phase = rng.random((count, 1)) * 2.0 * np.pi
     theta = phase + 2.0 * np.pi * np.arange(extra)[None, :] / extra
     out = (np.cos(theta)[..., None] * e1[:, None] + np.sin(theta)[..., None] * e2[:, None]).reshape(

@@ -125,14 +125,6 @@ def set_equal(ax: Axes3D, points: np.ndarray) -> None:
     ax.set_box_aspect((1.0, 1.0, 1.0))
 
 
-def orthonormal(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors orthogonal to the unit ``axis (3,)`` and to each other."""
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t1 = np.cross(axis, helper)
-    t1 /= np.linalg.norm(t1)
-    return t1, np.cross(axis, t1)
-
-
 def sphere_directions(count: int) -> np.ndarray:
     """``(count, 3)`` nearly uniform unit vectors (Fibonacci lattice)."""
     if count < 4:

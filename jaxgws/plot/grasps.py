@@ -11,6 +11,7 @@ from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d import Axes3D
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
+from jaxgws.geometry.sampling import perpendiculars
 from jaxgws.plot.common import (
     ArrayLike,
     as_points,
@@ -19,7 +20,6 @@ from jaxgws.plot.common import (
     axes3d,
     face_shades,
     mesh_arrays,
-    orthonormal,
     set_equal,
 )
 
@@ -84,7 +84,7 @@ def cone_triangles(
     mu, length = as_positive("mu", mu), as_positive("length", length)
     if int(resolution) < 3:
         raise ValueError(f"resolution must be >= 3, got {resolution}")
-    t1, t2 = orthonormal(n)
+    t1, t2 = (e[0] for e in perpendiculars(n[None]))
     angle = np.linspace(0.0, 2.0 * np.pi, int(resolution) + 1)
     circle = np.cos(angle)[:, None] * t1 + np.sin(angle)[:, None] * t2
     rim = p - length * n + (mu * length) * circle
