@@ -18,7 +18,6 @@ import numpy as np
 from jaxgws.cli.common import (
     CliError,
     Command,
-    add_contacts,
     check_number,
     check_output,
     contact_model_args,
@@ -33,7 +32,7 @@ HELP = "optimise grasps on a mesh surface by gradient ascent on Q"
 def configure(p: argparse.ArgumentParser) -> None:
     """Arguments of ``synth``."""
     p.add_argument("--mesh", required=True, help="bundled object id or mesh file")
-    add_contacts(p)
+    p.add_argument("--contacts", type=int, default=3, help="contacts per grasp (default 3)")
     p.add_argument("--batch", type=int, default=256, help="grasps optimised in parallel")
     p.add_argument("--steps", type=int, default=300, help="optimisation steps")
     p.add_argument("--mu", type=float, default=0.3, help="friction coefficient (default 0.3)")
