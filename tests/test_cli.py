@@ -290,6 +290,11 @@ def test_user_errors_stop_before_any_work(tmp_path, banana, grasps, capsys, monk
         ("--method qhull scores hard fingers only",
          [*score, "-o", r, "--method", "qhull", "--contact-model", "soft", "--torsion", 0.01]),
         ("--torque-scale must be a finite number", [*score, "-o", r, "--torque-scale", "inf"]),
+        # A dataset run (two inputs) shares the one-file run's checks of --com/--mesh/--torque-scale.
+        ("--torque-scale mesh needs --mesh",
+         ["score", src, src, "-o", tmp_path / "d", "--torque-scale", "mesh"]),
+        ("--com must be a finite number",
+         ["score", src, src, "-o", tmp_path / "d", "--com", 0, "inf", 0]),
         ("taken.npz: the output is a folder",
          ["sample", "--mesh", "011_banana", "-o", tmp_path / "taken.npz"]),
         ("--mu must be a finite number", ["sample", "--mesh", "011_banana", "--mu", "nan", "-o", r]),
