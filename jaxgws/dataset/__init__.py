@@ -16,13 +16,11 @@ and the block's first row, through a temporary file and a rename. So:
   every input row is in the result exactly once;
 - a file that cannot be read is reported by name, after the other files' blocks are written.
 
-``engine="ray"`` runs the blocks as a Ray Data pipeline: the block list is a dataset whose
-``map_batches`` stage is a pool of actors, one per device (a CPU core, or a GPU when the cluster
-has them), each holding the compiled solver for the whole run. The actors read their blocks from
-the files (which every node must see at the same paths) and write the parts. Ray restarts a killed
-actor and retries its blocks. Without ``address`` Ray starts a local cluster on this machine (and
-stops it at the end); ``address="auto"`` or ``"ray://host:10001"`` joins an existing one; an
-already initialised Ray (``ray.init`` by the caller) is used as it is.
+``engine="ray"`` runs the blocks on a pool of Ray actors (:mod:`jaxgws.dataset.ray_engine`), which
+read their blocks from the files (every node must see them at the same paths) and write the parts.
+Without ``address`` Ray starts a local cluster on this machine (and stops it at the end);
+``address="auto"`` or ``"ray://host:10001"`` joins an existing one; an already initialised Ray
+(``ray.init`` by the caller) is used as it is.
 """
 
 from __future__ import annotations
