@@ -146,7 +146,8 @@ class ExactScorer:
         return np.asarray(r.q), np.asarray(r.force_closure)
 
 
-def _cbf_scorer(norm: str, torque_scale: float) -> Callable[..., Chunk]:
+def _cbf_scorer(norm: str, torque_scale: float, *_hard) -> Callable[..., Chunk]:
+    """The seed paper's CBF Q (hard fingers: other contact models are refused at the boundary)."""
     from jaxgws.cbf import q_distance
 
     def score(contacts, normals, com, mu, size=None) -> Chunk:
@@ -156,7 +157,8 @@ def _cbf_scorer(norm: str, torque_scale: float) -> Callable[..., Chunk]:
     return score
 
 
-def _qhull_scorer(norm: str, torque_scale: float) -> Callable[..., Chunk]:
+def _qhull_scorer(norm: str, torque_scale: float, *_hard) -> Callable[..., Chunk]:
+    """Qhull-m with m = 8 pyramid sides, the paper's baseline (hard fingers)."""
     from jaxgws.reference import qhull_q
 
     def score(contacts, normals, com, mu, size=None) -> Chunk:
@@ -168,7 +170,7 @@ def _qhull_scorer(norm: str, torque_scale: float) -> Callable[..., Chunk]:
     return score
 
 
-# --method -> (the module it needs, a factory of norm and torque scale); baselines: hard fingers.
+# --method -> (the module it needs, its scorer factory); the baselines score hard fingers only.
 METHODS: dict[str, tuple[str, Callable[..., Callable[..., Chunk]]]] = {
     "exact": ("jaxgws.quality", ExactScorer),
     "cbf": ("jaxgws.cbf", _cbf_scorer),
@@ -182,9 +184,7 @@ def make_scorer(
     """``score(contacts, normals, com, mu, size=None) -> (q, force_closure)`` on host batches."""
     module, factory = METHODS[method]
     try:
-        if method == "exact":
-            return factory(norm, torque_scale, contact_model, torsion)
-        return factory(norm, torque_scale)
+        return factory(norm, torque_scale, contact_model, torsion)
     except ImportError as err:
         raise CliError(
             f"--method {method} needs {module}, which cannot be imported: {err}"
