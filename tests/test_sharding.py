@@ -96,22 +96,25 @@ _TWO_DEVICES = textwrap.dedent(
     g = sample_grasps(m, 4, 32, seed=0)
     c, n = g.contacts[:16], g.normals[:16]
     com = np.asarray(m.vertices).mean(0)
+    engine = _engine("linf", False, SolverOptions(), tuple(jax.devices()))
+    assert engine.sharding.mesh.devices.size == 2
+    # compile_for compiles ahead of time what later calls of that size run: 24 grasps run 16 rows
+    # per device, and so do 16 (padded: 8 rows and 8 padding per device). Nothing is left.
+    compile_for(c[:1], n[:1], com, mu=0.3, size=24)
+    compiled = set(engine.executables)
+    assert len(compiled) == 1, compiled
     both = quality(c, n, com, mu=0.3)
+    quality(g.contacts[:24], g.normals[:24], com, mu=0.3)
+    assert set(engine.executables) == compiled
     first = jax.devices()[:1]
+    whole = quality(c, n, com, mu=0.3, devices=first)  # the halves run its program, padded
     halves = [quality(c[s], n[s], com, mu=0.3, devices=first) for s in (slice(0, 8), slice(8, 16))]
-    for one in (halves, [quality(c, n, com, mu=0.3, devices=first)]):
+    for one in (halves, [whole]):
         np.testing.assert_allclose(both.q, np.concatenate([h.q for h in one]), rtol=1e-12, atol=0)
         assert np.array_equal(both.force_closure, np.concatenate([h.force_closure for h in one]))
         u = np.concatenate([h.direction for h in one])  # unique for force-closure grasps only
         np.testing.assert_allclose(both.direction[both.q > 0], u[both.q > 0], atol=1e-6)
     assert 2 <= np.count_nonzero(both.q > 0) <= 14, both.q  # both stages ran, on mixed blocks
-    engine = _engine("linf", False, SolverOptions(), tuple(jax.devices()))
-    assert engine.sharding.mesh.devices.size == 2
-    # compile_for compiles ahead of time what a later call of that size runs: nothing is left.
-    compile_for(c[:1], n[:1], com, mu=0.3, size=24)
-    compiled = set(engine.executables)
-    quality(g.contacts[:24], g.normals[:24], com, mu=0.3)
-    assert set(engine.executables) == compiled
 
     def exact(c, n):
         r = quality(c, n, com, mu=0.3)
@@ -134,10 +137,11 @@ _TWO_DEVICES = textwrap.dedent(
     # device's Q.
     traced = jax.jit(lambda c, n: quality(c, n, com, mu=0.3).q, compiler_options=cpu_options())
     placed = [jax.device_put(x, two.sharding) for x in (c, n)]  # 16 rows: no padding
-    q = traced(*placed)
+    program = traced.lower(*placed).compile()  # compiled once, inspected and run
+    assert not re.search(collective, program.as_text())
+    q = program(*placed)
     assert q.sharding.spec == two.sharding.spec, q.sharding
     np.testing.assert_allclose(np.asarray(q), both.q, rtol=1e-12, atol=0)
-    assert not re.search(collective, traced.lower(*placed).compile().as_text())
     print("OK")
     """
 )
@@ -147,6 +151,10 @@ def test_two_cpu_devices_give_identical_results():
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     env["JAX_PLATFORMS"] = "cpu"
+    # The persistent compile cache of the test session (tests/conftest.py): a rerun compiles nothing.
+    if jax.config.jax_compilation_cache_dir:
+        env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
     paths = [str(ROOT), str(ROOT / "tests"), env.get("PYTHONPATH")]
     env["PYTHONPATH"] = os.pathsep.join(filter(None, paths))
     run = subprocess.run(
