@@ -369,14 +369,32 @@ def descend_steps(
     return jax.lax.cond(start < coarse, run(jnp.float32), run(y.dtype), (y, level))
 
 
+def level_for_width(width: float, options: DescentOptions) -> float:
+    """The continuation level at which the schedule's width is ``width`` (relative to the value):
+    0 for ``options.width_start``, ``iterations - 1`` for ``options.width_end``."""
+    last = max(options.iterations - 1, 1)
+    return (
+        last
+        * math.log(width / options.width_start)
+        / math.log(options.width_end / options.width_start)
+    )
+
+
 def descend(
-    y0: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: str, options: DescentOptions
+    y0: jax.Array,
+    c: jax.Array,
+    B: jax.Array,
+    scale: jax.Array,
+    norm: str,
+    options: DescentOptions,
+    level: float | jax.Array = 0.0,
 ) -> jax.Array:
-    """Run the whole continuation from the unit start ``y0`` ``(6,)``; returns the final unit ``y``.
+    """Run the whole continuation from the unit start ``y0`` ``(6,)`` at continuation ``level``
+    (0: the first width is ``options.width_start``); returns the final unit ``y``.
 
     ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``.
     """
     coarse = min(max(options.coarse_steps, 0), options.iterations)
     rest = options.iterations - coarse
-    y, level = descend_steps(y0, 0.0, c, B, scale, norm, options, 0, coarse)
+    y, level = descend_steps(y0, level, c, B, scale, norm, options, 0, coarse)
     return descend_steps(y, level, c, B, scale, norm, options, coarse, rest)[0]

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgws import starts
-from jaxgws.descent import DescentOptions, descend, descend_steps, exact_value
+from jaxgws.descent import DescentOptions, descend, descend_steps, exact_value, level_for_width
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
 from jaxgws.polish import multipliers, polish, polish_certified
 from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values, safe_norm
@@ -50,9 +50,15 @@ class SolverOptions(NamedTuple):
     Attributes:
       random_directions: random seeds scored per grasp.
       screw_axes: axes per contact for the contact-screw seeds.
-      screw_starts: seeds kept per contact from its best screws.
+      screw_starts: seeds kept per contact from its best screws (more for few contacts, so
+        that the seeds fill the descent starts: :func:`screws_per_contact`).
       random_starts: seeds kept from the best random directions.
       descent_starts: descents run from the best seeds (all pair screws are seeds too).
+      narrow_starts: of these, the last ``narrow_starts`` descend again from the best seeds, at a
+        first smoothing width of ``narrow_width`` (relative to the value) instead of
+        ``descent.width_start``: a wide first step can carry a descent out of a narrow basin
+        next to a good seed, a narrow one can stall at a kink far from the minimiser.
+      narrow_width: see ``narrow_starts``.
       descent: options of the smoothed Newton descent.
       merge_at: descent steps after which the solver merges starts: a start that lies within
         ``merge_distance`` (in preconditioned unit coordinates) of a better-seeded start of its
@@ -69,7 +75,9 @@ class SolverOptions(NamedTuple):
     screw_axes: int = 256
     screw_starts: int = 2
     random_starts: int = 2
-    descent_starts: int = 12
+    descent_starts: int = 14
+    narrow_starts: int = 2
+    narrow_width: float = 0.05
     descent: DescentOptions = DescentOptions()
     merge_at: tuple[int, ...] = (10, 15, 20, 25)
     merge_distance: float = 1e-4
@@ -156,10 +164,18 @@ def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: str, k: int) 
     return directions[_lowest(values, min(k, directions.shape[0]))]
 
 
+def screws_per_contact(n: int, options: SolverOptions) -> int:
+    """Contact screws kept per contact of an ``n``-contact grasp: ``screw_starts``, or more where
+    the seeds would not fill the descent starts (two contacts have 2 pair screws; with 2 screws
+    each, 8 seeds for 12 starts left a two-finger soft grasp 1.6e-3 above Q)."""
+    missing = options.descent_starts - n * (n - 1) - options.random_starts
+    return max(options.screw_starts, -(-missing // max(n, 1)))
+
+
 def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
     """Candidate directions ``(k, 6)`` for ONE grasp: pair screws, best contact screws, best randoms.
 
-    ``k = n (n - 1) + n * screw_starts + random_starts``.
+    ``k = n (n - 1) + n * m + random_starts``, ``m`` from :func:`screws_per_contact`.
     """
     c, B = contact_matrices(grasp, soft=soft)
     arms = lever_arms(grasp)
@@ -168,11 +184,11 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     rows, n = jnp.concatenate([c, B.reshape(-1, 6)]), c.shape[0]
 
     def best_screws(arm: jax.Array) -> jax.Array:
-        """The best ``screw_starts`` unit screws about the contact at lever ``arm``."""
+        """The best ``m`` unit screws about the contact at lever ``arm``."""
         products, size = starts.screw_products(rows, arm, axes)
         values = products[:, :n] + safe_norm(products[:, n:].reshape(axes.shape[0], n, -1))
         h = jax.vmap(lambda v: combine(v, norm))(values) / size
-        picked = _lowest(h, min(options.screw_starts, axes.shape[0]))
+        picked = _lowest(h, min(screws_per_contact(n, options), axes.shape[0]))
         return _unit(jax.vmap(lambda e: starts.screw(e, arm))(axes[picked]))
 
     return jnp.concatenate(
@@ -184,10 +200,27 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
     )
 
 
+def _narrow_count(starts: int, options: SolverOptions) -> int:
+    """How many of ``starts`` descents are narrow starts (at least one wide start remains)."""
+    return min(max(options.narrow_starts, 0), starts - 1)
+
+
 def _start_order(values: jax.Array, options: SolverOptions) -> jax.Array:
-    """Indices ``(S,)`` of the seeds the descents start from, by their exact ``values`` ``(k,)``,
-    best first; the descents run in ``y = u / s`` (``_unit(seeds[order] / scale)``)."""
-    return _lowest(values, min(options.descent_starts, values.shape[0]))
+    """Indices ``(S,)`` of the seeds the descents start from, by their exact ``values`` ``(k,)``:
+    the best seeds, best first, then the best ``narrow_starts`` again (:func:`start_levels`); the
+    descents run in ``y = u / s`` (``_unit(seeds[order] / scale)``)."""
+    starts = min(options.descent_starts, values.shape[0])
+    narrow = _narrow_count(starts, options)
+    order = _lowest(values, starts - narrow)
+    return jnp.concatenate([order, order[:narrow]])
+
+
+def start_levels(starts: int, options: SolverOptions) -> np.ndarray:
+    """First continuation levels ``(S,)`` of the ``S = starts`` descents of :func:`_start_order`:
+    0 (the first width ``descent.width_start``), then the narrow starts' level."""
+    narrow = _narrow_count(starts, options)
+    level = level_for_width(options.narrow_width, options.descent)
+    return np.asarray([0.0] * (starts - narrow) + [level] * narrow)
 
 
 def pick_candidates(
@@ -211,7 +244,8 @@ def descend_candidates(
     scale = _precondition(lever_arms(grasp))
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
     y0 = _unit(seeds[_start_order(values, options)] / scale)
-    y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
+    levels = jnp.asarray(start_levels(y0.shape[0], options), y0.dtype)
+    y = jax.vmap(lambda y0, l0: descend(y0, c, B, scale, norm, options.descent, l0))(y0, levels)
     return pick_candidates(grasp, seeds, y, norm, soft, options)
 
 
@@ -454,7 +488,8 @@ def _descend_open(grasp: Grasp, y0: jax.Array, open_: jax.Array, norm: str, soft
         return y, level, kept
 
     kept = jnp.broadcast_to(open_[:, None], (b, count))
-    state = (y0, jnp.zeros((b, count), y0.dtype), kept)
+    levels = start_levels(count, options)
+    state = (y0, jnp.broadcast_to(jnp.asarray(levels, y0.dtype), (b, count)), kept)
     y, _, kept = jax.lax.fori_loop(0, firsts.shape[0], piece, state)
     return jnp.where(kept[..., None], y, jnp.nan)
 

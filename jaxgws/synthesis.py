@@ -251,6 +251,7 @@ _LIGHT = {
     "screw_starts": 2,
     "random_starts": 2,
     "descent_starts": 4,
+    "narrow_starts": 0,
     "polish_candidates": 2,
 }
 _LIGHT_SOLVER = SolverOptions()._replace(

@@ -1,5 +1,5 @@
 """The exact solver on certified sets of the grasps users score: antipodal, two-contact soft fingers
-(parallel jaw), L1, torque scale 1e-3 (``tests/data/make_sets.py``, README there)."""
+(parallel jaw), L1, torque scale 1e-3 and 10 (``tests/data/make_sets.py``, README there)."""
 
 import jax
 import numpy as np
@@ -13,6 +13,7 @@ SETS = [
     "006_mustard_bottle_n2_linf_ts1_soft",
     "035_power_drill_n4_l1_ts1_antipodal",
     "011_banana_n3_linf_ts0.001_antipodal",
+    "035_power_drill_n4_linf_ts10_antipodal",
 ]
 
 
@@ -47,15 +48,7 @@ def _check_accuracy(q: np.ndarray, d: dict) -> None:
     assert np.all(nonfc == 0.0), "a grasp that is not force closure got Q > 0"
 
 
-KNOWN_MISS = pytest.mark.xfail(
-    strict=True, reason="one two-finger soft grasp 1.6e-3 above Q: the descent misses its basin"
-)
-
-
-@pytest.mark.parametrize(
-    "name",
-    [pytest.param(s, marks=KNOWN_MISS) if "soft" in s else s for s in SETS],
-)
+@pytest.mark.parametrize("name", SETS)
 def test_user_sets_float64(name):
     d = load_certified(name)
     res = quality(*_all(d), **_kwargs(d))
