@@ -202,6 +202,15 @@ def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:
 
 def _newton(u0, c, B, norm, threshold, iterations, local):
     """Damped Newton on the optimality system of the states read off ``u0``; ``(z, states)``."""
+    return _newton_residual(u0, c, B, norm, threshold, iterations, local)[:2]
+
+
+def _newton_residual(u0, c, B, norm, threshold, iterations, local):
+    """:func:`_newton`, and the residual ``(N,)`` at its ``z``.
+
+    Each step keeps the residual of the trial it accepts, so that no residual is evaluated
+    twice (a copy of the residual in the program costs compile time as well as run time).
+    """
     n, m, _ = B.shape
     u0 = u0 / jnp.linalg.norm(u0)
     states = _states(u0, c, B, threshold, norm, local)
@@ -216,8 +225,8 @@ def _newton(u0, c, B, norm, threshold, iterations, local):
     z = z.at[6:].add(-_least_squares(jac[:, 6:], residual(z)))
     damping = jnp.asarray(_DAMPING, u0.dtype)
 
-    def step(z: jax.Array, _) -> tuple[jax.Array, None]:
-        r = residual(z)
+    def step(carry, _):
+        z, r = carry
         # Least squares rather than a plain solve: tied duplicates (equal contacts) make the
         # system singular.
         dz = _least_squares(_jacobian(z, c, B, states, norm), r)
@@ -225,12 +234,14 @@ def _newton(u0, c, B, norm, threshold, iterations, local):
         # Keep each step local: the states are only valid near u0.
         dz = dz * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dz[:6]), 1e-300))
         trial = z[None] - damping[:, None] * dz[None]
-        size = jax.vmap(lambda x: jnp.linalg.norm(residual(x)))(trial)
+        residuals = jax.vmap(residual)(trial)
+        size = jnp.linalg.norm(residuals, axis=1)
         best = jnp.argmin(size)
-        return jnp.where(size[best] < jnp.linalg.norm(r), trial[best], z), None
+        better = size[best] < jnp.linalg.norm(r)
+        return (jnp.where(better, trial[best], z), jnp.where(better, residuals[best], r)), None
 
-    z, _ = jax.lax.scan(step, z, None, length=iterations)
-    return z, states
+    (z, r), _ = jax.lax.scan(step, (z, residual(z)), None, length=iterations)
+    return z, states, r
 
 
 def _direction(z: jax.Array, u0: jax.Array) -> jax.Array:
@@ -265,8 +276,11 @@ _KKT_RESIDUAL = 1e-12
 _KKT_SLACK = 1e-9
 
 
-def is_kkt_point(z: jax.Array, c: jax.Array, B: jax.Array, states, norm: str) -> jax.Array:
-    """Whether ``z = (u, Q, multipliers)`` solves the optimality system with feasible multipliers.
+def is_kkt_point(
+    z: jax.Array, c: jax.Array, B: jax.Array, states, norm: str, residual: jax.Array | None = None
+) -> jax.Array:
+    """Whether ``z = (u, Q, multipliers)`` solves the optimality system with feasible multipliers
+    (``residual``: the system's residual at ``z`` where the caller has it).
 
     Then ``Q u`` is a subgradient of ``h`` at ``u``: a convex combination of support points of
     the contacts (hinge weights in [0, 1], tangential forces inside their cones), so ``u`` is a
@@ -289,7 +303,8 @@ def is_kkt_point(z: jax.Array, c: jax.Array, B: jax.Array, states, norm: str) ->
     else:
         feasible = jnp.where(hinge | disk, weight >= low, True)
         feasible &= jnp.where(disk, tangential <= weight + _KKT_SLACK, True)
-    solved = jnp.linalg.norm(_residual(z, c, B, states, norm)) <= _KKT_RESIDUAL * size
+    residual = _residual(z, c, B, states, norm) if residual is None else residual
+    solved = jnp.linalg.norm(residual) <= _KKT_RESIDUAL * size
     agrees = jnp.abs(z[6] - value) <= _KKT_SLACK * value
     return jnp.all(feasible) & solved & agrees & jnp.all(jnp.isfinite(z))
 
@@ -304,8 +319,8 @@ def polish_certified(
     local: bool | jax.Array = False,
 ) -> tuple[jax.Array, jax.Array]:
     """:func:`polish`, and whether the result is a KKT point (:func:`is_kkt_point`)."""
-    z, states = _newton(u0, c, B, norm, threshold, iterations, local)
-    return _direction(z, u0), is_kkt_point(z, c, B, states, norm)
+    z, states, residual = _newton_residual(u0, c, B, norm, threshold, iterations, local)
+    return _direction(z, u0), is_kkt_point(z, c, B, states, norm, residual)
 
 
 def multipliers(

@@ -140,14 +140,16 @@ def _lowest(values: jax.Array, k: int) -> jax.Array:
     big = jnp.finfo(values.dtype).max
     values = jnp.where(jnp.isfinite(values), jnp.minimum(values, big), big)
     index = jnp.arange(values.shape[0])
-    picked = []
-    for _ in range(k):
+
+    def pick(j, state):  # a loop, not unrolled: each unrolled pick is compiled code of its own
+        values, picked = state
         # argmin as two plain reductions: XLA's CPU code for the variadic (value, index) reduce
         # of argmin is several times slower.
         i = jnp.min(jnp.where(values == jnp.min(values), index, values.shape[0]))
-        picked.append(i)
-        values = values.at[i].set(jnp.inf)  # above ``big``: never picked again while others remain
-    return jnp.stack(picked)
+        # inf is above ``big``: never picked again while others remain
+        return values.at[i].set(jnp.inf), picked.at[j].set(i)
+
+    return jax.lax.fori_loop(0, k, pick, (values, jnp.zeros(k, index.dtype)))[1]
 
 
 def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: str, k: int) -> jax.Array:
@@ -400,10 +402,13 @@ def merge_starts(y: jax.Array, kept: jax.Array, distance: float) -> jax.Array:
     # The y are unit vectors: ||y_s - y_r||^2 = 2 - 2 y_s . y_r, products written as sums (XLA's
     # CPU dot runs one library call per grasp).
     near = 1.0 - jnp.sum(y[:, :, None, :] * y[:, None, :, :], axis=-1) < 0.5 * distance**2
-    for s in range(1, y.shape[1]):
-        drop = jnp.any(near[:, s, :s] & kept[:, :s], axis=1)
-        kept = kept.at[:, s].set(kept[:, s] & ~drop)
-    return kept
+    earlier = jnp.arange(y.shape[1])
+
+    def merge(s, kept):  # a loop over the starts in rank order (unrolled, each is compiled anew)
+        drop = jnp.any(near[:, s, :] & kept & (earlier < s), axis=1)
+        return kept.at[:, s].set(kept[:, s] & ~drop)
+
+    return jax.lax.fori_loop(1, y.shape[1], merge, kept)
 
 
 def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
