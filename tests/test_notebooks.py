@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import time
 
+import jax
 import nbformat
 import pytest
 from nbclient import NotebookClient
@@ -29,6 +30,10 @@ def test_all_notebooks_present():
 def test_notebook_runs(path, monkeypatch):
     monkeypatch.setenv("JAXGWS_NB_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    # The kernels share the test session's persistent compile cache (tests/conftest.py).
+    if jax.config.jax_compilation_cache_dir:
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", jax.config.jax_compilation_cache_dir)
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     # The kernel imports jaxgws from this checkout even when the package is not installed.
     paths = [str(ROOT), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(paths))
