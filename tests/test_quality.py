@@ -19,11 +19,14 @@ from jaxgws.quality import (
     _compact,
     _engine,
     _over_open,
+    _start_order,
     compile_for,
     ferrari_canny,
     merge_starts,
     quality,
+    screws_per_contact,
     solve_direction,
+    start_levels,
 )
 from jaxgws.reference import certified_q
 from jaxgws.support import support_value
@@ -279,6 +282,25 @@ def test_merge_starts_drops_followers_of_kept_starts_only():
     assert merged.tolist() == [[True, False, True, True, False]]
     assert merge_starts(y, kept, 1e-5).tolist() == kept.tolist()
     assert merge_starts(y, kept, 2.0).tolist() == [[True, False, False, False, False]]
+
+
+def test_narrow_starts_repeat_the_best_seeds_at_the_narrow_width():
+    """The last ``narrow_starts`` descents start from the best seeds again, at a level whose
+    width is ``narrow_width``; two contacts get enough screw seeds to fill the starts."""
+    o = SolverOptions()
+    values = jnp.asarray([5.0, 1.0, 4.0, 2.0, 3.0] + [9.0] * 20)
+    order = np.asarray(_start_order(values, o))
+    wide = o.descent_starts - o.narrow_starts
+    assert order[:4].tolist() == [1, 3, 4, 2] and len(set(order[:wide].tolist())) == wide
+    assert order[wide:].tolist() == order[: o.narrow_starts].tolist()
+    levels = start_levels(o.descent_starts, o)
+    assert np.all(levels[:wide] == 0.0)
+    d = o.descent
+    ratio = (d.width_end / d.width_start) ** (levels[wide:] / (d.iterations - 1))
+    np.testing.assert_allclose(d.width_start * ratio, o.narrow_width, rtol=1e-12)
+    assert start_levels(1, o).tolist() == [0.0]  # a single start stays wide
+    seeds = lambda n: n * (n - 1) + n * screws_per_contact(n, o) + o.random_starts  # noqa: E731
+    assert seeds(2) >= o.descent_starts and screws_per_contact(4, o) == o.screw_starts
 
 
 def test_gradient_matches_finite_differences(banana):

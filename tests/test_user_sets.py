@@ -17,6 +17,20 @@ SETS = [
 ]
 
 
+# Certified grasps scored in the same batch as a set (one program): three antipodal drill grasps
+# (seed 5 of the issue's pool) whose wide first descent steps once left Q 1.7-3.0% high.
+EXTRA = {"035_power_drill_n4_linf_ts1_antipodal": "antipodal_misses"}
+
+
+def _load(name: str) -> dict:
+    d = load_certified(name)
+    if name in EXTRA:
+        extra = load_certified(EXTRA[name])
+        for key in ("contacts", "normals", "q_lower", "q_upper"):
+            d[key] = np.concatenate([d[key], extra[key]])
+    return d
+
+
 def _kwargs(d: dict, dtype=np.float64) -> dict:
     kw = dict(
         mu=dtype(d["mu"]),
@@ -50,7 +64,7 @@ def _check_accuracy(q: np.ndarray, d: dict) -> None:
 
 @pytest.mark.parametrize("name", SETS)
 def test_user_sets_float64(name):
-    d = load_certified(name)
+    d = _load(name)
     res = quality(*_all(d), **_kwargs(d))
     _check_accuracy(np.asarray(res.q), d)
     k = len(d["q_upper"])
@@ -60,7 +74,7 @@ def test_user_sets_float64(name):
 @pytest.mark.parametrize("name", SETS)
 def test_user_sets_float32_flags_match_float64(name):
     """float32 cannot resolve Q to 1e-6, but its force-closure flags are float64's."""
-    d = load_certified(name)
+    d = _load(name)
     res = quality(*_all(d, np.float32), **_kwargs(d, np.float32))
     assert np.asarray(res.q).dtype == np.float32
     k = len(d["q_upper"])
@@ -72,7 +86,7 @@ def test_user_sets_float32_flags_match_float64(name):
 )
 def test_user_sets_under_jit(name):
     """The traced program (one program, every polish) meets the same targets."""
-    d = load_certified(name)
+    d = _load(name)
     kw = _kwargs(d)
     c, n, com = _all(d)
     q = jax.jit(lambda c, n: quality(c, n, com, **kw).q)(c, n)
