@@ -1,0 +1,136 @@
+"""The object's signed distance, nearest surface point and inward normal, as a jitted field.
+
+Built once per mesh (NumPy/SciPy and one jitted pass, outside the loop): on a regular grid around
+the object every node stores its exact signed distance (m, negative inside), the nearest surface
+point and the mesh's inward normal there (barycentric blend of the vertex normals). Under ``jit``
+:func:`query` interpolates the three trilinearly, so values and gradients are finite everywhere;
+outside the grid the point is clamped onto it and the remaining distance added. :func:`exact_query`
+answers the same question exactly (closest point over the nearest faces) for set-up and re-scoring.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
+
+from jaxgws.surface import closest_point_triangle
+
+
+class Field(NamedTuple):
+    """A grid field of one mesh.
+
+    Attributes:
+      origin: ``(3,)`` position (m) of grid node ``(0, 0, 0)``.
+      spacing: ``()`` node spacing (m).
+      table: ``(X, Y, Z, 7)`` per node: signed distance (m), nearest point ``(3,)``, inward unit
+        normal at it ``(3,)``.
+    """
+
+    origin: jax.Array
+    spacing: jax.Array
+    table: jax.Array
+
+
+class Nearest(NamedTuple):
+    """Signed distance ``(...)`` (m, < 0 inside), nearest surface point ``(..., 3)`` and unit
+    inward normal ``(..., 3)`` of a batch of query points ``(..., 3)``."""
+
+    distance: jax.Array
+    point: jax.Array
+    normal: jax.Array
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-300)
+
+
+@jax.jit
+def _closest_among(points: jax.Array, tris: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Closest of ``k`` candidate triangles ``(N, k, 3, 3)`` to each point ``(N, 3)``."""
+    pts, bary = jax.vmap(jax.vmap(closest_point_triangle, in_axes=(None, 0)))(points, tris)
+    d2 = jnp.sum((pts - points[:, None, :]) ** 2, axis=-1)
+    best = jnp.argmin(d2, axis=1)
+    rows = jnp.arange(points.shape[0])
+    return pts[rows, best], bary[rows, best], best
+
+
+def exact_query(mesh: Any, points: np.ndarray, candidates: int = 16, chunk: int = 8192) -> Nearest:
+    """Exact nearest point over the ``candidates`` faces with the nearest centroids (NumPy out).
+
+    ``mesh`` has ``vertices``, ``faces`` and outward ``vertex_normals`` (``jaxgws.load_mesh``).
+    The sign is that of ``(x - p) . n(p)``, ``n`` the blended outward vertex normal at ``p``.
+    """
+    vertices = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.faces, np.int64)
+    vnormals = _unit_rows(np.asarray(mesh.vertex_normals, np.float64))
+    tris = vertices[faces]
+    tree = cKDTree(tris.mean(axis=1))
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    k = min(candidates, len(faces))
+    out_d, out_p, out_n = [], [], []
+    for start in range(0, len(pts), chunk):
+        block = pts[start : start + chunk]
+        _, near = tree.query(block, k=k)
+        near = np.asarray(near).reshape(len(block), k)
+        p, bary, best = (np.asarray(a) for a in _closest_among(block, tris[near]))
+        face = faces[near[np.arange(len(block)), best]]
+        normal = _unit_rows(np.einsum("nk,nkd->nd", bary, vnormals[face]))
+        gap = block - p
+        dist = np.linalg.norm(gap, axis=1)
+        sign = np.where(np.einsum("nd,nd->n", gap, normal) < 0, -1.0, 1.0)
+        out_d.append(sign * dist)
+        out_p.append(p)
+        out_n.append(-normal)
+    shape = np.shape(points)[:-1]
+    return Nearest(
+        np.concatenate(out_d).reshape(shape),
+        np.concatenate(out_p).reshape(shape + (3,)),
+        np.concatenate(out_n).reshape(shape + (3,)),
+    )
+
+
+def build_field(mesh: Any, *, spacing: float = 0.004, margin: float = 0.05) -> Field:
+    """Grid field of ``mesh`` with node ``spacing`` (m), ``margin`` (m) beyond its bounding box."""
+    if not spacing > 0 or not margin >= 0:
+        raise ValueError(f"spacing must be > 0 and margin >= 0, got {spacing}, {margin}")
+    vertices = np.asarray(mesh.vertices, np.float64)
+    lo = vertices.min(axis=0) - margin
+    hi = vertices.max(axis=0) + margin
+    counts = np.maximum(np.ceil((hi - lo) / spacing).astype(int) + 1, 2)
+    axes = [lo[i] + spacing * np.arange(counts[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    near = exact_query(mesh, grid.reshape(-1, 3))
+    table = np.concatenate([near.distance.reshape(-1, 1), near.point, near.normal], axis=1).reshape(
+        tuple(counts) + (7,)
+    )
+    dtype = jnp.zeros(()).dtype
+    return Field(jnp.asarray(lo, dtype), jnp.asarray(spacing, dtype), jnp.asarray(table, dtype))
+
+
+def query(field: Field, x: jax.Array) -> Nearest:
+    """Trilinear :class:`Nearest` of points ``x`` ``(..., 3)`` (jit, vmap and grad safe)."""
+    shape = jnp.asarray(field.table.shape[:3])
+    rel = (x - field.origin) / field.spacing
+    clamped = jnp.clip(rel, 0.0, (shape - 1).astype(rel.dtype))
+    # Points beyond the grid: the clamped node's distance plus the way back to the grid.
+    beyond = (rel - clamped) * field.spacing
+    sq = jnp.sum(beyond * beyond, axis=-1)
+    ok = sq > 0
+    extra = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    base = jnp.clip(jnp.floor(clamped).astype(jnp.int32), 0, shape - 2)
+    frac = clamped - base
+    value = jnp.zeros(x.shape[:-1] + (7,), x.dtype)
+    for corner in range(8):
+        bits = jnp.asarray([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
+        idx = base + bits
+        w = jnp.prod(jnp.where(bits == 1, frac, 1.0 - frac), axis=-1)
+        value = value + w[..., None] * field.table[idx[..., 0], idx[..., 1], idx[..., 2]]
+    normal = value[..., 4:]
+    nsq = jnp.sum(normal * normal, axis=-1, keepdims=True)
+    nok = nsq > 1e-20
+    normal = jnp.where(nok, normal / jnp.sqrt(jnp.where(nok, nsq, 1.0)), 0.0)
+    return Nearest(value[..., 0] + extra, value[..., 1:4], normal)

@@ -1,0 +1,384 @@
+"""Hand-level grasp synthesis: optax over wrist poses and joints, exact Q in the energy.
+
+Each of ``batch`` hands starts open, from a random direction around the object, its grasp centre
+(the mean of its contact geoms) just inside the object's extreme point along that direction and
+its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
+
+    E = -w_q S + w_d sum_i |d_i| + w_p sum_s max(0, r_s - phi(c_s))
+
+- ``S``: exact Q of the contacts (the object's nearest surface points to the contact geoms, the
+  mesh's inward normals there) in its signed form (:func:`jaxgws.surrogate.envelope_value` at the
+  exact solver's minimising direction, recomputed every ``exact_every`` steps): ``= Q`` inside
+  force closure, ``<= 0`` outside, with the envelope gradient; ``energy="frictionless"`` uses
+  DexGraspNet's ``-|| sum_i (n_i, lam r_i x n_i) ||`` (unit normal forces) in its place;
+- ``d_i``: signed gap between contact geom ``i`` and the surface (:mod:`jaxgws.hands.field`);
+- the last term: penetration of the spheres covering every collision geom of the hand.
+
+Joints are ``low + (high - low) * sigmoid(theta)`` (always within their ranges), the wrist
+rotation a free quaternion normalised in the kinematics. Gradients flow from ``S`` through the
+contacts and MJX kinematics to the wrist pose and the joints. At the end every hand is re-scored
+exactly: nearest points by exact point-triangle queries, Q by :func:`jaxgws.ferrari_canny`.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxgws.grasp import Grasp
+from jaxgws.hands.field import Field, build_field, exact_query, query
+from jaxgws.hands.kinematics import (
+    HandPose,
+    body_spheres,
+    contact_spheres,
+    geom_frames,
+    local_frames,
+)
+from jaxgws.hands.model import Hand
+from jaxgws.quality import SolverOptions, ferrari_canny, solve_direction
+from jaxgws.surrogate import envelope_value
+
+ENERGIES = ("exact_q", "frictionless")
+
+
+class HandSynthesisOptions(NamedTuple):
+    """Options of :func:`synthesize` (hashable).
+
+    Attributes:
+      steps: optimisation steps.
+      lr: Adam learning rate (wrist position in cm, quaternion, joint logits).
+      exact_every: steps between exact-solver directions (1: every step).
+      mu: friction coefficient of Q.
+      torque_scale: lam (1/m); None: ``1 / mesh.length``.
+      w_q, w_distance, w_penetration: energy weights (distances in m).
+      init_depth: how deep (m) the grasp centre starts inside the object's extreme point.
+      spacing: grid spacing (m) of the object's distance field.
+    """
+
+    steps: int = 200
+    lr: float = 0.05
+    exact_every: int = 1
+    mu: float = 0.5
+    torque_scale: float | None = None
+    w_q: float = 1.0
+    w_distance: float = 100.0
+    w_penetration: float = 300.0
+    init_depth: float = 0.02
+    spacing: float = 0.004
+
+
+class HandSynthesisResult(NamedTuple):
+    """Grasps of ``B`` hands with ``n`` contacts.
+
+    Attributes:
+      poses: :class:`HandPose` with batch ``(B,)``.
+      contacts: ``(B, n, 3)`` object surface points nearest the contact geoms (m).
+      normals: ``(B, n, 3)`` inward unit normals there.
+      q: ``(B,)`` exact Ferrari-Canny Q (L-inf, re-scored).
+      force_closure: ``(B,)`` bool, ``q > 0``.
+      penetration_m: ``(B,)`` deepest penetration of the hand's covering spheres (m).
+      distance_m: ``(B,)`` largest gap between a contact geom and the surface (m; < 0: pressed in).
+      wall_s: wall time of the whole call (s).
+    """
+
+    poses: HandPose
+    contacts: np.ndarray
+    normals: np.ndarray
+    q: np.ndarray
+    force_closure: np.ndarray
+    penetration_m: np.ndarray
+    distance_m: np.ndarray
+    wall_s: float
+
+
+class _Static(NamedTuple):
+    """Arrays of one hand and object, closed over by the jitted step."""
+
+    low: jax.Array
+    high: jax.Array
+    contact_index: jax.Array  # (n, k) rows of contact spheres per contact geom (repeats pad)
+    contact_radius: jax.Array  # (Sc,)
+    body_radius: jax.Array  # (Sb,)
+    com: jax.Array
+    mu: jax.Array
+    lam: jax.Array
+    torsion: jax.Array
+
+
+class _Params(NamedTuple):
+    pos_cm: jax.Array  # (B, 3)
+    quat: jax.Array  # (B, 4)
+    theta: jax.Array  # (B, J)
+
+
+def _pose(prm: _Params, st: _Static) -> HandPose:
+    joints = st.low + (st.high - st.low) * jax.nn.sigmoid(prm.theta)
+    return HandPose(0.01 * prm.pos_cm, prm.quat, joints)
+
+
+def _contact_index(hand: Hand) -> np.ndarray:
+    owner = np.asarray(hand.contact_spheres.geom)
+    rows = [np.flatnonzero(owner == i) for i in range(len(hand.contact_geoms))]
+    width = max(len(r) for r in rows)
+    return np.stack([np.concatenate([r, np.full(width - len(r), r[-1])]) for r in rows])
+
+
+def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
+    """Contacts ``(n, 3)``, inward normals ``(n, 3)``, gaps ``(n,)`` and penetrations ``(Sb,)``."""
+    frames = geom_frames(hand, pose)
+    near = query(field, contact_spheres(hand, frames))
+    gaps = (near.distance - st.contact_radius)[st.contact_index]
+    pick = jnp.take_along_axis(st.contact_index, jnp.argmin(gaps, axis=1)[:, None], axis=1)[:, 0]
+    body = query(field, body_spheres(hand, frames))
+    pen = jnp.maximum(st.body_radius - body.distance, 0.0)
+    return near.point[pick], near.normal[pick], jnp.min(gaps, axis=1), pen
+
+
+def _grasp(contacts: jax.Array, normals: jax.Array, st: _Static) -> Grasp:
+    return Grasp(contacts, normals, st.com, st.mu, st.lam, st.torsion)
+
+
+def _frictionless(g: Grasp) -> jax.Array:
+    """``-|| sum_i (n_i, lam r_i x n_i) ||``: DexGraspNet's force-closure energy, negated."""
+    arms = g.torque_scale * (g.contacts - g.com)
+    w = jnp.concatenate([g.normals, jnp.cross(arms, g.normals)], axis=-1).sum(axis=0)
+    sq = jnp.sum(w * w)
+    return -jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+
+def _energy_one(prm: _Params, u: jax.Array, hand: Hand, field: Field, st: _Static, cfg):
+    opts, energy = cfg
+    contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
+    g = _grasp(contacts, normals, st)
+    score = envelope_value(u, g, "linf") if energy == "exact_q" else _frictionless(g)
+    total = (
+        -opts.w_q * score
+        + opts.w_distance * jnp.sum(jnp.abs(gaps))
+        + opts.w_penetration * jnp.sum(pen)
+    )
+    return total, (score, jnp.max(pen))
+
+
+# In-loop exact solver: fewer seeds and descents than the scoring defaults.
+_LOOP_SOLVER = SolverOptions(
+    random_directions=64,
+    screw_axes=64,
+    screw_starts=2,
+    random_starts=2,
+    descent_starts=4,
+    polish_candidates=2,
+)
+
+
+def _directions(prm: _Params, hand: Hand, field: Field, st: _Static, soft: bool) -> jax.Array:
+    def one(p):
+        contacts, normals, _, _ = _contacts_of(hand, _pose(p, st), field, st)
+        g = jax.lax.stop_gradient(_grasp(contacts, normals, st))
+        return solve_direction(g, "linf", soft, _LOOP_SOLVER)
+
+    return jax.vmap(one)(prm)
+
+
+def _make_run(hand: Hand, optimizer, cfg, soft: bool):
+    opts, energy = cfg
+
+    def batch_energy(prm, u, field, st):
+        e, aux = jax.vmap(_energy_one, in_axes=(0, 0, None, None, None, None))(
+            prm, u, hand, field, st, cfg
+        )
+        return jnp.sum(e), aux
+
+    def step(carry, index):
+        prm, opt_state, u, field, st = carry
+        if energy == "exact_q":
+            u = jax.lax.cond(
+                index % opts.exact_every == 0,
+                lambda: _directions(prm, hand, field, st, soft),
+                lambda: u,
+            )
+        (_, aux), grad = jax.value_and_grad(batch_energy, has_aux=True)(prm, u, field, st)
+        updates, opt_state = optimizer.update(grad, opt_state, prm)
+        prm = optax.apply_updates(prm, updates)
+        return (prm, opt_state, u, field, st), aux[0].mean()
+
+    @jax.jit
+    def run(prm, field, st):
+        opt_state = optimizer.init(prm)
+        u = jnp.zeros(prm.pos_cm.shape[:1] + (6,), prm.pos_cm.dtype).at[:, 0].set(1.0)
+        carry, trace = jax.lax.scan(step, (prm, opt_state, u, field, st), jnp.arange(opts.steps))
+        return carry[0], trace
+
+    return run
+
+
+def _rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Quaternion (w, x, y, z) of the shortest rotation taking unit ``a`` onto unit ``b`` (rows)."""
+    w = 1.0 + np.einsum("ij,ij->i", a, b)
+    xyz = np.cross(a, b)
+    flip = w < 1e-8
+    # Opposite vectors: half a turn about any axis normal to a.
+    perp = np.cross(a, np.where(np.abs(a[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+    q = np.concatenate([w[:, None], xyz], axis=1)
+    q[flip] = np.concatenate([np.zeros((flip.sum(), 1)), perp[flip]], axis=1)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a.T
+    w2, x2, y2, z2 = b.T
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=1,
+    )
+
+
+def _qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate rows ``v`` (B, 3) by quaternions ``q`` (B, 4)."""
+    qv = np.concatenate([np.zeros((len(v), 1)), v], axis=1)
+    conj = q * np.array([1.0, -1, -1, -1])
+    return _qmul(_qmul(q, qv), conj)[:, 1:]
+
+
+def hand_axes(hand: Hand) -> tuple[np.ndarray, np.ndarray]:
+    """Grasp centre ``(3,)`` (mean contact geom, open hand) and approach axis, hand root frame.
+
+    The approach axis points from the root origin to the grasp centre, except for the bundled
+    Allegro hand, whose palm faces +x.
+    """
+    frames = local_frames(hand, jnp.asarray(hand.default_open))
+    centre = np.asarray(frames.pos)[list(hand.contact_geoms)].mean(axis=0)
+    if hand.name == "allegro":
+        return centre, np.array([1.0, 0.0, 0.0])
+    norm = np.linalg.norm(centre)
+    axis = centre / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
+    return centre, axis
+
+
+def initial_poses(hand: Hand, mesh: Any, count: int, seed: int, depth: float) -> HandPose:
+    """Open hands around ``mesh``: random approach directions, random roll about them (NumPy)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(count, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    vertices = np.asarray(mesh.vertices)
+    extreme = vertices[np.argmax(d @ (vertices - mesh.com).T, axis=1)]
+    centre, axis = hand_axes(hand)
+    turn = _rotation_to(np.tile(axis, (count, 1)), -d)
+    angle = rng.uniform(0, 2 * np.pi, count)
+    roll = np.concatenate([np.cos(angle / 2)[:, None], -d * np.sin(angle / 2)[:, None]], axis=1)
+    quat = _qmul(roll, turn)
+    target = extreme - depth * d
+    pos = target - _qrot(quat, np.tile(centre, (count, 1)))
+    joints = np.tile(hand.default_open, (count, 1))
+    return HandPose(pos, quat, joints)
+
+
+def _static(hand: Hand, mesh: Any, opts: HandSynthesisOptions) -> _Static:
+    dtype = jnp.zeros(()).dtype
+    lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
+    return _Static(
+        jnp.asarray(hand.joint_low, dtype),
+        jnp.asarray(hand.joint_high, dtype),
+        jnp.asarray(_contact_index(hand)),
+        jnp.asarray(hand.contact_spheres.radius, dtype),
+        jnp.asarray(hand.body_spheres.radius, dtype),
+        jnp.asarray(mesh.com, dtype),
+        jnp.asarray(opts.mu, dtype),
+        jnp.asarray(lam, dtype),
+        jnp.asarray(hand.torsion, dtype),
+    )
+
+
+def _params(pose: HandPose, hand: Hand) -> _Params:
+    span = hand.joint_high - hand.joint_low
+    frac = np.clip((np.asarray(pose.joints) - hand.joint_low) / span, 1e-3, 1 - 1e-3)
+    dtype = jnp.zeros(()).dtype
+    return _Params(
+        jnp.asarray(100.0 * np.asarray(pose.wrist_pos), dtype),
+        jnp.asarray(pose.wrist_quat, dtype),
+        jnp.asarray(np.log(frac / (1 - frac)), dtype),
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _field_cached(mesh: Any, spacing: float) -> Field:
+    return build_field(mesh, spacing=spacing)
+
+
+def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, wall0: float):
+    """Exact contacts, Q, penetration and gaps of ``poses`` (B,): a :class:`HandSynthesisResult`."""
+    frames = jax.jit(jax.vmap(lambda p: geom_frames(hand, p)))(poses)
+    cs = np.asarray(jax.vmap(lambda f: contact_spheres(hand, f))(frames))
+    bs = np.asarray(jax.vmap(lambda f: body_spheres(hand, f))(frames))
+    near = exact_query(mesh, cs)
+    gaps = near.distance - hand.contact_spheres.radius
+    index = _contact_index(hand)
+    pick = index[np.arange(len(index)), np.argmin(gaps[:, index], axis=2)]
+    rows = np.arange(len(cs))[:, None]
+    contacts, normals = near.point[rows, pick], near.normal[rows, pick]
+    body = exact_query(mesh, bs)
+    pen = np.maximum(hand.body_spheres.radius - body.distance, 0.0).max(axis=1)
+    lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
+    soft = hand.contact_model == "soft"
+    q = np.asarray(
+        ferrari_canny(
+            contacts,
+            normals,
+            mesh.com,
+            mu=opts.mu,
+            torque_scale=lam,
+            contact_model=hand.contact_model,
+            torsion=hand.torsion if soft else 0.0,
+        )
+    )
+    poses = HandPose(*(np.asarray(x) for x in poses))
+    return HandSynthesisResult(
+        poses,
+        contacts,
+        normals,
+        q,
+        q > 0,
+        pen,
+        gaps[rows, pick].max(axis=1),
+        time.perf_counter() - wall0,
+    )
+
+
+def synthesize(
+    hand: Hand,
+    mesh: Any,
+    *,
+    batch: int = 256,
+    energy: str = "exact_q",
+    seed: int = 0,
+    options: HandSynthesisOptions | None = None,
+) -> HandSynthesisResult:
+    """Optimise ``batch`` grasps of ``hand`` on ``mesh`` (a :class:`jaxgws.ObjectMesh`).
+
+    Raises:
+      ValueError: unknown ``energy``, ``batch < 1``, bad options.
+    """
+    if energy not in ENERGIES:
+        raise ValueError(f"energy must be one of {ENERGIES}, got {energy!r}")
+    if not isinstance(batch, int | np.integer) or batch < 1:
+        raise ValueError(f"batch must be a positive int, got {batch!r}")
+    opts = HandSynthesisOptions() if options is None else options
+    if opts.steps < 0 or opts.exact_every < 1:
+        raise ValueError("options: steps must be >= 0 and exact_every >= 1")
+    wall0 = time.perf_counter()
+    field = _field_cached(mesh, float(opts.spacing))
+    st = _static(hand, mesh, opts)
+    prm = _params(initial_poses(hand, mesh, batch, seed, opts.init_depth), hand)
+    run = _make_run(hand, optax.adam(opts.lr), (opts, energy), hand.contact_model == "soft")
+    prm, _ = run(prm, field, st)
+    return rescore(hand, mesh, _pose(prm, st), opts, wall0)
