@@ -25,7 +25,7 @@ class Field(NamedTuple):
 
     Attributes:
       origin: ``(3,)`` position (m) of grid node ``(0, 0, 0)``.
-      spacing: ``()`` node spacing (m).
+      spacing: ``(3,)`` node spacing (m) along each axis.
       table: ``(X, Y, Z, 7)`` per node: signed distance (m), nearest point ``(3,)``, inward unit
         normal at it ``(3,)``.
     """
@@ -58,7 +58,7 @@ def _closest_among(points: jax.Array, tris: jax.Array) -> tuple[jax.Array, jax.A
     return pts[rows, best], bary[rows, best], best
 
 
-def exact_query(mesh: Any, points: np.ndarray, candidates: int = 16, chunk: int = 8192) -> Nearest:
+def exact_query(mesh: Any, points: np.ndarray, candidates: int = 8, chunk: int = 16384) -> Nearest:
     """Exact nearest point over the ``candidates`` faces with the nearest centroids (NumPy out).
 
     ``mesh`` has ``vertices``, ``faces`` and outward ``vertex_normals`` (``jaxgws.load_mesh``).
@@ -74,7 +74,7 @@ def exact_query(mesh: Any, points: np.ndarray, candidates: int = 16, chunk: int 
     out_d, out_p, out_n = [], [], []
     for start in range(0, len(pts), chunk):
         block = pts[start : start + chunk]
-        _, near = tree.query(block, k=k)
+        _, near = tree.query(block, k=k, workers=-1)
         near = np.asarray(near).reshape(len(block), k)
         p, bary, best = (np.asarray(a) for a in _closest_among(block, tris[near]))
         face = faces[near[np.arange(len(block)), best]]
@@ -93,15 +93,19 @@ def exact_query(mesh: Any, points: np.ndarray, candidates: int = 16, chunk: int 
     )
 
 
-def build_field(mesh: Any, *, spacing: float = 0.004, margin: float = 0.05) -> Field:
-    """Grid field of ``mesh`` with node ``spacing`` (m), ``margin`` (m) beyond its bounding box."""
-    if not spacing > 0 or not margin >= 0:
-        raise ValueError(f"spacing must be > 0 and margin >= 0, got {spacing}, {margin}")
+def build_field(mesh: Any, *, nodes: int = 56, margin: float = 0.05) -> Field:
+    """Grid field of ``mesh``: ``nodes`` per axis over its bounding box grown by ``margin`` (m).
+
+    The node count is the same for every mesh, so one compiled loop serves them all.
+    """
+    if not isinstance(nodes, int | np.integer) or nodes < 2 or not margin > 0:
+        raise ValueError(f"nodes must be an int >= 2 and margin > 0, got {nodes!r}, {margin!r}")
     vertices = np.asarray(mesh.vertices, np.float64)
     lo = vertices.min(axis=0) - margin
     hi = vertices.max(axis=0) + margin
-    counts = np.maximum(np.ceil((hi - lo) / spacing).astype(int) + 1, 2)
-    axes = [lo[i] + spacing * np.arange(counts[i]) for i in range(3)]
+    spacing = (hi - lo) / (nodes - 1)
+    counts = (nodes, nodes, nodes)
+    axes = [lo[i] + spacing[i] * np.arange(nodes) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
     near = exact_query(mesh, grid.reshape(-1, 3))
     table = np.concatenate([near.distance.reshape(-1, 1), near.point, near.normal], axis=1).reshape(

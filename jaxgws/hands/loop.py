@@ -56,21 +56,24 @@ class HandSynthesisOptions(NamedTuple):
       exact_every: steps between exact-solver directions (1: every step).
       mu: friction coefficient of Q.
       torque_scale: lam (1/m); None: ``1 / mesh.length``.
-      w_q, w_distance, w_penetration: energy weights (distances in m).
+      w_q, w_distance, w_penetration: energy weights (distances in m) at the first step.
+      ramp: the distance and penetration weights grow linearly to ``(1 + ramp)`` times theirs by
+        the last step (contacts first find a good grasp, then settle onto the surface).
       init_depth: how deep (m) the grasp centre starts inside the object's extreme point.
-      spacing: grid spacing (m) of the object's distance field.
+      nodes: grid nodes per axis of the object's distance field.
     """
 
     steps: int = 200
     lr: float = 0.05
-    exact_every: int = 1
+    exact_every: int = 5
     mu: float = 0.5
     torque_scale: float | None = None
     w_q: float = 1.0
     w_distance: float = 100.0
     w_penetration: float = 300.0
+    ramp: float = 9.0
     init_depth: float = 0.02
-    spacing: float = 0.004
+    nodes: int = 56
 
 
 class HandSynthesisResult(NamedTuple):
@@ -152,15 +155,15 @@ def _frictionless(g: Grasp) -> jax.Array:
     return -jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
 
 
-def _energy_one(prm: _Params, u: jax.Array, hand: Hand, field: Field, st: _Static, cfg):
+def _energy_one(prm: _Params, u, grow, hand: Hand, field: Field, st: _Static, cfg):
     opts, energy = cfg
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
     g = _grasp(contacts, normals, st)
     score = envelope_value(u, g, "linf") if energy == "exact_q" else _frictionless(g)
     total = (
         -opts.w_q * score
-        + opts.w_distance * jnp.sum(jnp.abs(gaps))
-        + opts.w_penetration * jnp.sum(pen)
+        + grow * opts.w_distance * jnp.sum(jnp.abs(gaps))
+        + grow * opts.w_penetration * jnp.sum(pen)
     )
     return total, (score, jnp.max(pen))
 
@@ -188,9 +191,9 @@ def _directions(prm: _Params, hand: Hand, field: Field, st: _Static, soft: bool)
 def _make_run(hand: Hand, optimizer, cfg, soft: bool):
     opts, energy = cfg
 
-    def batch_energy(prm, u, field, st):
-        e, aux = jax.vmap(_energy_one, in_axes=(0, 0, None, None, None, None))(
-            prm, u, hand, field, st, cfg
+    def batch_energy(prm, u, grow, field, st):
+        e, aux = jax.vmap(_energy_one, in_axes=(0, 0, None, None, None, None, None))(
+            prm, u, grow, hand, field, st, cfg
         )
         return jnp.sum(e), aux
 
@@ -202,7 +205,8 @@ def _make_run(hand: Hand, optimizer, cfg, soft: bool):
                 lambda: _directions(prm, hand, field, st, soft),
                 lambda: u,
             )
-        (_, aux), grad = jax.value_and_grad(batch_energy, has_aux=True)(prm, u, field, st)
+        grow = 1.0 + opts.ramp * index / max(opts.steps - 1, 1)
+        (_, aux), grad = jax.value_and_grad(batch_energy, has_aux=True)(prm, u, grow, field, st)
         updates, opt_state = optimizer.update(grad, opt_state, prm)
         prm = optax.apply_updates(prm, updates)
         return (prm, opt_state, u, field, st), aux[0].mean()
@@ -215,6 +219,19 @@ def _make_run(hand: Hand, optimizer, cfg, soft: bool):
         return carry[0], trace
 
     return run
+
+
+_RUNS: dict[tuple, Any] = {}
+
+
+def _run_for(hand: Hand, opts: HandSynthesisOptions, energy: str):
+    """The jitted loop of one hand, options and energy (kept: a new object reuses its program)."""
+    key = (hand.xml_path, hand.contact_names, hand.contact_model, hand.torsion, opts, energy)
+    if key not in _RUNS:
+        soft = hand.contact_model == "soft"
+        lr = optax.cosine_decay_schedule(opts.lr, max(opts.steps, 1), alpha=0.2)
+        _RUNS[key] = _make_run(hand, optax.adam(lr), (opts, energy), soft)
+    return _RUNS[key]
 
 
 def _rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -311,8 +328,8 @@ def _params(pose: HandPose, hand: Hand) -> _Params:
 
 
 @functools.lru_cache(maxsize=8)
-def _field_cached(mesh: Any, spacing: float) -> Field:
-    return build_field(mesh, spacing=spacing)
+def _field_cached(mesh: Any, nodes: int) -> Field:
+    return build_field(mesh, nodes=nodes)
 
 
 def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, wall0: float):
@@ -376,9 +393,9 @@ def synthesize(
     if opts.steps < 0 or opts.exact_every < 1:
         raise ValueError("options: steps must be >= 0 and exact_every >= 1")
     wall0 = time.perf_counter()
-    field = _field_cached(mesh, float(opts.spacing))
+    field = _field_cached(mesh, int(opts.nodes))
     st = _static(hand, mesh, opts)
     prm = _params(initial_poses(hand, mesh, batch, seed, opts.init_depth), hand)
-    run = _make_run(hand, optax.adam(opts.lr), (opts, energy), hand.contact_model == "soft")
+    run = _run_for(hand, opts, energy)
     prm, _ = run(prm, field, st)
     return rescore(hand, mesh, _pose(prm, st), opts, wall0)
