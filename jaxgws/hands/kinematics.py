@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgws.hands.model import Hand, Spheres, import_mujoco
 
@@ -89,3 +90,44 @@ def body_spheres(hand: Hand, frames: GeomFrames) -> jax.Array:
 def batched_frames(hand: Hand, pose: HandPose) -> GeomFrames:
     """:func:`geom_frames` over a batch of poses ``(B, ...)``."""
     return jax.vmap(lambda p: geom_frames(hand, p))(pose)
+
+
+def check_pose(hand: Hand, pose: HandPose) -> HandPose:
+    """``pose`` as float arrays with one batch shape ``B``; ValueError naming a bad field."""
+    if not isinstance(pose, HandPose):
+        raise TypeError(f"pose must be a HandPose, got {type(pose).__name__}")
+    fields = {}
+    for name, width in (("wrist_pos", 3), ("wrist_quat", 4), ("joints", len(hand.joint_names))):
+        x = np.asarray(getattr(pose, name), dtype=np.float64)
+        if x.ndim < 1 or x.shape[-1] != width:
+            raise ValueError(f"pose.{name} must have shape (..., {width}), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"pose.{name} contains NaN or inf")
+        fields[name] = x
+    batch = {x.shape[:-1] for x in fields.values()}
+    if len(batch) != 1:
+        raise ValueError(f"pose fields must share one batch shape, got {sorted(batch)}")
+    if np.any(np.linalg.norm(fields["wrist_quat"], axis=-1) < 1e-9):
+        raise ValueError("pose.wrist_quat must be nonzero quaternions")
+    return HandPose(**fields)
+
+
+def forward(hand: Hand, pose: HandPose) -> GeomFrames:
+    """Geom frames ``(B, G, 3)``, ``(B, G, 3, 3)`` in the object frame of poses with any batch ``B``."""
+    pose = check_pose(hand, pose)
+    batch = pose.joints.shape[:-1]
+    flat = HandPose(*(jnp.asarray(x.reshape(-1, x.shape[-1])) for x in pose))
+    frames = _forward_jit(hand)(flat)
+    return GeomFrames(
+        frames.pos.reshape(batch + frames.pos.shape[1:]),
+        frames.rot.reshape(batch + frames.rot.shape[1:]),
+    )
+
+
+_FORWARD: dict[str, object] = {}
+
+
+def _forward_jit(hand: Hand):
+    if hand.xml_path not in _FORWARD:
+        _FORWARD[hand.xml_path] = jax.jit(lambda p: batched_frames(hand, p))
+    return _FORWARD[hand.xml_path]

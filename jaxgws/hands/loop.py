@@ -36,7 +36,9 @@ from jaxgws.hands.field import Field, build_field, exact_query, query
 from jaxgws.hands.kinematics import (
     HandPose,
     body_spheres,
+    check_pose,
     contact_spheres,
+    forward,
     geom_frames,
     local_frames,
 )
@@ -334,7 +336,8 @@ def _field_cached(mesh: Any, nodes: int) -> Field:
 
 def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, wall0: float):
     """Exact contacts, Q, penetration and gaps of ``poses`` (B,): a :class:`HandSynthesisResult`."""
-    frames = jax.jit(jax.vmap(lambda p: geom_frames(hand, p)))(poses)
+    poses = check_pose(hand, poses)
+    frames = forward(hand, poses)
     cs = np.asarray(jax.vmap(lambda f: contact_spheres(hand, f))(frames))
     bs = np.asarray(jax.vmap(lambda f: body_spheres(hand, f))(frames))
     near = exact_query(mesh, cs)

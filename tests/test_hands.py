@@ -1,0 +1,158 @@
+"""jaxgws.hands: MJCF loading, MJX kinematics, the object's distance field, the synthesis loop."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("mujoco.mjx")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import jaxgws  # noqa: E402
+from jaxgws.hands import HandPose, HandSynthesisOptions, load, synthesize  # noqa: E402
+from jaxgws.hands.field import build_field, exact_query, query  # noqa: E402
+from jaxgws.hands.kinematics import forward, local_frames  # noqa: E402
+from jaxgws.hands.loop import initial_poses, rescore  # noqa: E402
+from jaxgws.hands.model import import_mujoco  # noqa: E402
+from jaxgws.surface import closest_point_mesh, surface_arrays  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def allegro():
+    return load("allegro")
+
+
+@pytest.fixture(scope="module")
+def mustard():
+    return jaxgws.load_mesh("006_mustard_bottle")
+
+
+def _mj_geoms(hand, q):
+    mujoco, _ = import_mujoco()
+    data = mujoco.MjData(hand.mj_model)
+    data.qpos[:] = q
+    mujoco.mj_kinematics(hand.mj_model, data)
+    return data.geom_xpos.copy(), data.geom_xmat.reshape(-1, 3, 3).copy()
+
+
+def test_allegro_model(allegro):
+    assert len(allegro.joint_names) == 16 and allegro.mj_model.nu == 16
+    assert allegro.contact_names == ("ff_tip", "mf_tip", "rf_tip", "th_tip")
+    assert np.all(allegro.joint_low < allegro.joint_high)
+    assert np.all(
+        (allegro.default_open >= allegro.joint_low) & (allegro.default_open <= allegro.joint_high)
+    )
+
+
+def test_kinematics_match_mujoco(allegro):
+    rng = np.random.default_rng(0)
+    qs = rng.uniform(allegro.joint_low, allegro.joint_high, size=(4, 16))
+    fk = jax.jit(jax.vmap(lambda q: local_frames(allegro, q)))(jnp.asarray(qs))
+    for q, pos, rot in zip(qs, np.asarray(fk.pos), np.asarray(fk.rot), strict=True):
+        ref_pos, ref_rot = _mj_geoms(allegro, q)
+        np.testing.assert_allclose(pos, ref_pos, atol=1e-9)
+        np.testing.assert_allclose(rot, ref_rot, atol=1e-9)
+
+
+def test_wrist_pose_applied(allegro):
+    q = allegro.default_open
+    quat = np.array([np.cos(0.4), 0.0, np.sin(0.4), 0.0])  # 0.8 rad about y
+    shift = np.array([0.1, -0.2, 0.3])
+    frames = forward(allegro, HandPose(shift[None], quat[None], q[None]))
+    ref_pos, _ = _mj_geoms(allegro, q)
+    c, s = np.cos(0.8), np.sin(0.8)
+    rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    np.testing.assert_allclose(np.asarray(frames.pos[0]), ref_pos @ rot.T + shift, atol=1e-9)
+
+
+def test_contact_gradient_matches_finite_differences(allegro):
+    tip = allegro.contact_geoms[3]  # thumb: its chain has all four joint axes
+    q0 = np.array([0.1, 0.5, 0.4, 0.3] * 3 + [0.9, 0.4, 0.5, 0.3])
+    jac = np.asarray(
+        jax.jit(jax.jacfwd(lambda q: local_frames(allegro, q).pos[tip]))(jnp.asarray(q0))
+    )
+    eps = 1e-6
+    fd = np.zeros((3, 16))
+    for j in range(16):
+        dq = np.zeros(16)
+        dq[j] = eps
+        fd[:, j] = (_mj_geoms(allegro, q0 + dq)[0][tip] - _mj_geoms(allegro, q0 - dq)[0][tip]) / (
+            2 * eps
+        )
+    np.testing.assert_allclose(jac, fd, atol=1e-7)
+    assert np.abs(jac[:, 12:]).max() > 1e-3 and np.abs(jac[:, :12]).max() == 0
+
+
+def test_field_against_trimesh(mustard):
+    import trimesh
+
+    field = build_field(mustard, nodes=32)
+    rng = np.random.default_rng(1)
+    pts = mustard.vertices[rng.integers(0, len(mustard.vertices), 40)] + rng.normal(
+        0, 0.01, (40, 3)
+    )
+    ref = -trimesh.proximity.signed_distance(mustard.trimesh, pts)  # trimesh: positive inside
+    exact = exact_query(mustard, pts)
+    # Brute force over every face (trimesh's own closest point misses faces by ~1e-5 m at times).
+    surf = surface_arrays(mustard)
+    brute = jax.jit(jax.vmap(lambda p: closest_point_mesh(p, surf)))(jnp.asarray(pts))
+    np.testing.assert_allclose(exact.point, np.asarray(brute.point), atol=1e-9)
+    np.testing.assert_allclose(exact.distance, np.sign(ref) * np.asarray(brute.distance), atol=1e-9)
+    np.testing.assert_allclose(exact.distance, ref, atol=2e-5)
+    closest = exact.point
+    near = jax.jit(query)(field, jnp.asarray(pts))
+    # Trilinear interpolation: errors well below one node spacing (5 to 9 mm here), smallest near
+    # the surface; deep inside, near the medial axis where the distance has a kink, larger.
+    h = float(field.spacing.max())
+    err = np.abs(np.asarray(near.distance) - ref)
+    assert err[np.abs(ref) < 0.005].max() < 0.2 * h and err.max() < 0.3 * h
+    assert np.median(err) < 0.02 * h
+    assert np.abs(np.asarray(near.point) - closest)[np.abs(ref) < 0.005].max() < 0.3 * h
+    n = np.asarray(near.normal)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    grad = np.asarray(jax.vmap(jax.grad(lambda x: query(field, x).distance))(jnp.asarray(pts)))
+    assert np.all(np.isfinite(grad))
+    # The distance gradient points out of the object, against the inward normal.
+    assert np.all(np.einsum("ij,ij->i", grad, n) < -0.5)
+
+
+def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
+    opts = HandSynthesisOptions(steps=30, nodes=24, w_q=10.0)
+    start = rescore(
+        allegro, mustard, initial_poses(allegro, mustard, 6, 3, opts.init_depth), opts, 0.0
+    )
+    res = synthesize(allegro, mustard, batch=6, seed=3, options=opts)
+    assert res.q.shape == (6,) and res.contacts.shape == (6, 4, 3)
+    assert res.q.mean() > start.q.mean() + 0.01
+    assert res.penetration_m.max() < 0.003
+    assert np.all(np.isfinite(res.poses.joints))
+    assert np.all(
+        (res.poses.joints >= allegro.joint_low) & (res.poses.joints <= allegro.joint_high)
+    )
+
+
+def test_bad_input(allegro, mustard, tmp_path):
+    with pytest.raises(ValueError, match="hand must be one of"):
+        load("no-such-hand")
+    with pytest.raises(ValueError, match="contacts: no geom named 'nope'"):
+        load("allegro", contacts=["ff_tip", "nope"])
+    with pytest.raises(ValueError, match="contacts: name the contact geoms"):
+        load(allegro.xml_path)
+    bad = tmp_path / "bad.xml"
+    bad.write_text(
+        "<mujoco><worldbody><body><joint type='ball'/><geom size='0.1'/></body></worldbody></mujoco>"
+    )
+    with pytest.raises(ValueError, match="only hinge and slide"):
+        load(str(bad), contacts=["a", "b"])
+    with pytest.raises(ValueError, match="energy must be one of"):
+        synthesize(allegro, mustard, energy="pyramid")
+    with pytest.raises(ValueError, match="batch must be a positive int"):
+        synthesize(allegro, mustard, batch=0)
+    good = HandPose(np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), np.zeros((2, 16)))
+    with pytest.raises(ValueError, match="pose.joints must have shape"):
+        forward(allegro, good._replace(joints=np.zeros((2, 15))))
+    with pytest.raises(ValueError, match="one batch shape"):
+        forward(allegro, good._replace(wrist_pos=np.zeros((3, 3))))
+    with pytest.raises(ValueError, match="nonzero quaternions"):
+        forward(allegro, good._replace(wrist_quat=np.zeros((2, 4))))
