@@ -7,22 +7,30 @@
     res = jaxgws.hands.synthesize(hand, mesh, batch=256)  # poses, contacts, exact q, penetration
     base = jaxgws.hands.sample_poses(hand, mesh, 256, seed=0)
 
-Needs the ``hands`` extra (``pip install 'jaxgws[hands]'``: mujoco, mujoco-mjx, coacd).
+Needs the ``hands`` extra (``pip install 'jaxgws[hands]'``: mujoco, mujoco-mjx, coacd). Names load
+on first use, so importing the package (e.g. to build the CLI parser) stays cheap.
 """
 
-from jaxgws.hands.baselines import sample_poses
-from jaxgws.hands.kinematics import HandPose, geom_frames, quat_to_mat
-from jaxgws.hands.loop import HandSynthesisOptions, HandSynthesisResult, synthesize
-from jaxgws.hands.model import Hand, load
+import importlib
 
-__all__ = [
-    "Hand",
-    "HandPose",
-    "HandSynthesisOptions",
-    "HandSynthesisResult",
-    "geom_frames",
-    "load",
-    "quat_to_mat",
-    "sample_poses",
-    "synthesize",
-]
+_NAMES = {
+    "Hand": "model",
+    "load": "model",
+    "HandPose": "kinematics",
+    "forward": "kinematics",
+    "geom_frames": "kinematics",
+    "quat_to_mat": "kinematics",
+    "HandSynthesisOptions": "loop",
+    "HandSynthesisResult": "loop",
+    "synthesize": "loop",
+    "sample_poses": "baselines",
+}
+
+
+def __getattr__(name: str):
+    if name in _NAMES:
+        return getattr(importlib.import_module(f"jaxgws.hands.{_NAMES[name]}"), name)
+    raise AttributeError(f"module 'jaxgws.hands' has no attribute {name!r}")
+
+
+__all__ = sorted(_NAMES)
