@@ -6,7 +6,7 @@
   x = -right_slide (metres from the centre plane x = 0) and span z = 0.045 .. 0.085; the grasp
   centre of a closed jaw is (0, 0, 0.065). Each slide joint counts the opening of its finger:
   0 = pad on the centre plane, 0.055 = fully open (11 cm between the pads). Closing a finger means
-  lowering its joint value; the position actuators (kp 1000 N/m, at most 40 N) follow that sign.
+  lowering its joint value; the position actuators (kp 8000 N/m, at most 60 N) follow that sign.
 
   The pads are soft fingers: condim 4 gives them torsional friction (friction[1], metres) besides
   the sliding friction friction[0].
@@ -17,8 +17,8 @@
   <default>
     <default class="jaw">
       <geom type="box" rgba="0.35 0.35 0.4 1" density="1000" condim="3" friction="0.5 0.005 0.0001"/>
-      <joint type="slide" range="0 0.055" limited="true" damping="20" armature="0.01"/>
-      <position kp="1000" ctrlrange="0 0.055" ctrllimited="true" forcerange="-40 40"
+      <joint type="slide" range="0 0.055" limited="true" damping="40" armature="0.05"/>
+      <position kp="8000" ctrlrange="0 0.055" ctrllimited="true" forcerange="-60 60"
                 forcelimited="true"/>
       <default class="pad">
         <geom rgba="0.85 0.45 0.2 1" condim="4" friction="0.5 0.005 0.0001"/>

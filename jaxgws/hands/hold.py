@@ -1,0 +1,315 @@
+"""Physics hold test: does a hand pose keep the object when the object's weight pulls every way?
+
+Protocol (MuJoCo C, one scene per hand and object, grasps run one after another):
+
+1. The object is a free body whose collision shape is its CoACD convex decomposition
+   (:mod:`jaxgws.hands.decompose`); its mass is ``density`` x the mesh volume, its centre of mass
+   and inertia those of the solid mesh. It starts at rest in the mesh frame.
+2. The hand's MJCF world frame is mounted on a mocap body at the wrist pose (``wrist_quat`` maps
+   the hand frame to the object frame), its joints start at the pose's values, and each position
+   actuator's target is set past the pose, away from the open hand, by ``squeeze`` x the joint's
+   range: the fingers press on the object.
+3. Every contact has sliding friction ``friction`` (the hand's torsional and rolling coefficients
+   stay as its file sets them); elliptic cones, ``impratio``, the implicit-fast integrator at
+   ``timestep``. No gravity acts on the hand (its actuators hold it); the object's weight is a force
+   ``m * gravity`` at its centre of mass.
+4. ``settle_s`` seconds of squeeze without weight, then, from that state, the weight along +x, -x,
+   +y, -y, +z, -z in turn (each run from the settled state) for ``hold_s`` seconds.
+5. The grasp holds when in every direction the centre of mass stays within ``max_shift_m`` of where
+   it started and the object turns less than ``max_turn_deg``. A run stops once both limits are
+   exceeded, so values past the limits are lower bounds.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from jaxgws.hands.decompose import ConvexPieces, DecomposeOptions, decompose
+from jaxgws.mesh import ObjectMesh, load_mesh
+
+HAND_PREFIX = "hand/"
+DIRECTIONS = np.array(
+    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64
+)  # the weight's direction in each run, object frame
+_CHECK_EVERY_S = 0.05  # how often a run samples the object's pose
+
+
+class HoldOptions(NamedTuple):
+    """The hold test's protocol (see the module docstring).
+
+    Attributes:
+      timestep: MuJoCo step (s).
+      friction: sliding friction coefficient of every contact.
+      density: object density (kg/m^3) that turns the mesh volume into a mass.
+      squeeze: how far past the pose each actuator target sits, as a fraction of the joint range.
+      settle_s: squeeze time before any weight acts (s).
+      hold_s: time the weight pulls along each direction (s).
+      gravity: magnitude of the weight's acceleration (m/s^2).
+      impratio: MuJoCo's ratio of frictional to normal constraint impedance.
+      max_shift_m: largest centre-of-mass travel of a grasp that holds (m).
+      max_turn_deg: largest rotation of a grasp that holds (degrees).
+      decomposition: CoACD settings of the object's convex pieces.
+      cache_dir: folder of cached decompositions (None: the default, see decompose.py).
+    """
+
+    timestep: float = 0.002
+    friction: float = 0.5
+    density: float = 1000.0
+    squeeze: float = 0.1
+    settle_s: float = 0.25
+    hold_s: float = 1.0
+    gravity: float = 9.81
+    impratio: float = 10.0
+    max_shift_m: float = 0.02
+    max_turn_deg: float = 15.0
+    decomposition: DecomposeOptions = DecomposeOptions()
+    cache_dir: str | None = None
+
+
+class HoldResult(NamedTuple):
+    """Outcome of :func:`hold_test` for ``B`` grasps, directions in the order of ``DIRECTIONS``.
+
+    Attributes:
+      holds: ``(B,)`` bool, every direction within both limits.
+      shift_m: ``(B, 6)`` largest centre-of-mass travel from the start during each run (m).
+      turn_deg: ``(B, 6)`` largest rotation from the start during each run (degrees).
+    """
+
+    holds: np.ndarray
+    shift_m: np.ndarray
+    turn_deg: np.ndarray
+
+
+class HoldScene(NamedTuple):
+    """A compiled hand-and-object MuJoCo scene, reusable across grasps.
+
+    Attributes:
+      model: the ``mujoco.MjModel``.
+      object_body: body id of the object.
+      object_qpos: ``(7,)`` qpos addresses of the object's free joint.
+      joint_qpos: ``(J,)`` qpos addresses of the hand's joints, in the hand's joint order.
+      joint_ctrl: ``(J,)`` actuator id driving each joint, -1 where none does.
+      mass: object mass (kg).
+      com: ``(3,)`` object centre of mass in the object frame (m).
+    """
+
+    model: Any
+    object_body: int
+    object_qpos: np.ndarray
+    joint_qpos: np.ndarray
+    joint_ctrl: np.ndarray
+    mass: float
+    com: np.ndarray
+
+
+def _check_options(options: HoldOptions) -> None:
+    if not isinstance(options, HoldOptions):
+        raise TypeError(f"options must be a HoldOptions, got {type(options).__name__}")
+    for name in ("timestep", "friction", "density", "hold_s", "impratio", "max_shift_m"):
+        value = getattr(options, name)
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"options.{name} must be a finite number > 0, got {value}")
+    for name in ("squeeze", "settle_s", "gravity"):
+        value = getattr(options, name)
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"options.{name} must be a finite number >= 0, got {value}")
+    if not 0 < options.max_turn_deg <= 180:
+        raise ValueError(f"options.max_turn_deg must be in (0, 180], got {options.max_turn_deg}")
+
+
+def _object_body(spec: Any, mesh: ObjectMesh, pieces: ConvexPieces, options: HoldOptions):
+    """Add the object (free body, one mesh geom per convex piece); returns (mass, com)."""
+    import mujoco
+
+    props = mesh.trimesh.mass_properties  # unit density: mass = volume, inertia per unit density
+    volume = float(props["mass"])
+    if not volume > 0:
+        raise ValueError(f"{mesh.name}: the mesh encloses no volume (is it closed?)")
+    mass = options.density * volume
+    com = np.asarray(props["center_mass"], dtype=np.float64)
+    inertia = options.density * np.asarray(props["inertia"], dtype=np.float64)
+    body = spec.worldbody.add_body(name="object", explicitinertial=True, mass=mass, ipos=com)
+    body.fullinertia = [inertia[0, 0], inertia[1, 1], inertia[2, 2]] + [
+        inertia[0, 1],
+        inertia[0, 2],
+        inertia[1, 2],
+    ]
+    body.add_freejoint(name="object")
+    for k, (v, f) in enumerate(zip(pieces.vertices, pieces.faces, strict=True)):
+        spec.add_mesh(name=f"object_piece{k}", uservert=v.ravel(), userface=f.ravel())
+        body.add_geom(
+            name=f"object_piece{k}",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=f"object_piece{k}",
+            friction=[options.friction, 0.0, 0.0],  # contacts take the hand's torsion/rolling
+            condim=3,
+            density=0.0,
+            rgba=[0.3, 0.6, 0.9, 1.0],
+        )
+    return mass, com
+
+
+def _mount_hand(spec: Any, xml_path: str, friction: float) -> None:
+    """Attach the hand file's first body, its world frame on a mocap body named ``wrist``."""
+    import mujoco
+
+    hand = mujoco.MjSpec.from_file(xml_path)
+    root = hand.worldbody.first_body()
+    if root is None:
+        raise ValueError(f"{xml_path}: the hand file has no body")
+    wrist = spec.worldbody.add_body(name="wrist", mocap=True)
+    wrist.add_frame().attach_body(root, HAND_PREFIX, "")
+    for geom in spec.geoms:
+        if geom.name.startswith(HAND_PREFIX) or geom.name == "":
+            geom.friction[0] = friction
+
+
+def _joint_ctrl(model: Any, joint_ids: np.ndarray) -> np.ndarray:
+    """Actuator id acting on each joint (first one found), -1 where none."""
+    import mujoco
+
+    ctrl = np.full(len(joint_ids), -1, dtype=np.int64)
+    for a in range(model.nu):
+        if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
+            continue
+        hit = np.nonzero(joint_ids == model.actuator_trnid[a, 0])[0]
+        if len(hit) and ctrl[hit[0]] < 0:
+            ctrl[hit[0]] = a
+    return ctrl
+
+
+def build_scene(
+    hand: Any, mesh: ObjectMesh | str, options: HoldOptions = HoldOptions()
+) -> HoldScene:
+    """Compile the hold test's MuJoCo scene for ``hand`` (a :class:`jaxgws.hands.Hand`) and ``mesh``."""
+    import mujoco
+
+    _check_options(options)
+    if not isinstance(mesh, ObjectMesh):
+        mesh = load_mesh(mesh)
+    pieces = decompose(mesh, options.decomposition, cache_dir=options.cache_dir)
+    spec = mujoco.MjSpec()
+    spec.option.timestep = options.timestep
+    spec.option.gravity = [0.0, 0.0, 0.0]
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = options.impratio
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    mass, com = _object_body(spec, mesh, pieces, options)
+    _mount_hand(spec, hand.xml_path, options.friction)
+    model = spec.compile()
+    joint_ids = np.array(
+        [model.joint(HAND_PREFIX + name).id for name in hand.joint_names], dtype=np.int64
+    )
+    body = model.body("object").id
+    return HoldScene(
+        model=model,
+        object_body=body,
+        object_qpos=model.jnt_qposadr[model.body_jntadr[body]] + np.arange(7),
+        joint_qpos=model.jnt_qposadr[joint_ids],
+        joint_ctrl=_joint_ctrl(model, joint_ids),
+        mass=mass,
+        com=com,
+    )
+
+
+def _targets(hand: Any, joints: np.ndarray, squeeze: float) -> np.ndarray:
+    """Actuator targets past ``joints``, away from the open hand, by ``squeeze`` x the range."""
+    low, high = np.asarray(hand.joint_low, float), np.asarray(hand.joint_high, float)
+    away = np.sign(joints - np.asarray(hand.default_open, float))
+    return np.clip(joints + away * squeeze * (high - low), low, high)
+
+
+def _turn_deg(quat: np.ndarray) -> float:
+    """Rotation angle (degrees) of a unit quaternion w, x, y, z."""
+    return float(np.degrees(2.0 * np.arctan2(np.linalg.norm(quat[1:]), abs(quat[0]))))
+
+
+def _run_direction(scene: HoldScene, data: Any, start: Any, force: np.ndarray, opts: HoldOptions):
+    """From state ``start``, push the object with ``force`` for ``hold_s``; (max shift, max turn)."""
+    import mujoco
+
+    mujoco.mj_setState(scene.model, data, start, mujoco.mjtState.mjSTATE_INTEGRATION)
+    data.xfrc_applied[scene.object_body, :3] = force
+    steps = max(1, round(_CHECK_EVERY_S / opts.timestep))
+    shift = turn = 0.0
+    for _ in range(max(1, round(opts.hold_s / (steps * opts.timestep)))):
+        mujoco.mj_step(scene.model, data, nstep=steps)
+        shift = max(shift, float(np.linalg.norm(data.xipos[scene.object_body] - scene.com)))
+        turn = max(turn, _turn_deg(data.xquat[scene.object_body]))
+        if shift >= opts.max_shift_m and turn >= opts.max_turn_deg:
+            break
+    return shift, turn
+
+
+def _settle(scene: HoldScene, data: Any, hand: Any, pose: tuple, opts: HoldOptions) -> np.ndarray:
+    """Place object and hand for one grasp, squeeze for ``settle_s``; returns the state."""
+    import mujoco
+
+    wrist_pos, wrist_quat, joints = pose
+    mujoco.mj_resetData(scene.model, data)
+    data.qpos[scene.object_qpos] = [0, 0, 0, 1, 0, 0, 0]
+    data.mocap_pos[0] = wrist_pos
+    data.mocap_quat[0] = wrist_quat / np.linalg.norm(wrist_quat)
+    data.qpos[scene.joint_qpos] = joints
+    driven = scene.joint_ctrl >= 0
+    data.ctrl[scene.joint_ctrl[driven]] = _targets(hand, joints, opts.squeeze)[driven]
+    mujoco.mj_forward(scene.model, data)
+    settle_steps = round(opts.settle_s / opts.timestep)
+    if settle_steps:
+        mujoco.mj_step(scene.model, data, nstep=settle_steps)
+    kind = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(scene.model, kind))
+    mujoco.mj_getState(scene.model, data, state, kind)
+    return state
+
+
+def _poses(hand: Any, poses: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flatten and check a HandPose into (B, 3), (B, 4), (B, J) float64 arrays."""
+    j = len(hand.joint_names)
+    arrays = []
+    for name, size in (("wrist_pos", 3), ("wrist_quat", 4), ("joints", j)):
+        a = np.asarray(getattr(poses, name), dtype=np.float64)
+        if a.ndim == 0 or a.shape[-1] != size:
+            raise ValueError(f"poses.{name} must have shape (..., {size}), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"poses.{name} contains NaN or inf")
+        arrays.append(a.reshape(-1, size))
+    if len({len(a) for a in arrays}) != 1:
+        raise ValueError("poses.wrist_pos, wrist_quat and joints must share their batch shape")
+    if np.any(np.linalg.norm(arrays[1], axis=-1) < 1e-9):
+        raise ValueError("poses.wrist_quat has a zero quaternion")
+    return arrays[0], arrays[1], arrays[2]
+
+
+def hold_test(
+    hand: Any, mesh: ObjectMesh | str, poses: Any, options: HoldOptions = HoldOptions()
+) -> HoldResult:
+    """Run the hold test (module docstring) on each grasp of ``poses`` (a ``HandPose``, batch ``B``).
+
+    Args:
+      hand: a :class:`jaxgws.hands.Hand` (its ``xml_path``, joint names, ranges, open pose).
+      mesh: the object, an :class:`~jaxgws.mesh.ObjectMesh` or anything ``load_mesh`` accepts.
+      poses: wrist poses (object frame) and joint values, leading batch shape ``(...)`` flattened.
+      options: the protocol.
+
+    Returns:
+      :class:`HoldResult` with ``B = prod(batch shape)`` rows.
+    """
+    import mujoco
+
+    pos, quat, joints = _poses(hand, poses)
+    scene = build_scene(hand, mesh, options)
+    data = mujoco.MjData(scene.model)
+    shift = np.zeros((len(pos), len(DIRECTIONS)))
+    turn = np.zeros_like(shift)
+    weight = scene.mass * options.gravity
+    for b in range(len(pos)):
+        start = _settle(scene, data, hand, (pos[b], quat[b], joints[b]), options)
+        for k, direction in enumerate(DIRECTIONS):
+            shift[b, k], turn[b, k] = _run_direction(
+                scene, data, start, weight * direction, options
+            )
+    holds = np.all((shift < options.max_shift_m) & (turn < options.max_turn_deg), axis=1)
+    return HoldResult(holds=holds, shift_m=shift, turn_deg=turn)
