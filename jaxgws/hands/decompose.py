@@ -142,7 +142,7 @@ def _load(path: str) -> list[tuple[np.ndarray, np.ndarray]] | None:
 
 def decompose(
     mesh: ObjectMesh | str | os.PathLike,
-    options: DecomposeOptions = DecomposeOptions(),
+    options: DecomposeOptions | None = None,
     *,
     cache_dir: str | os.PathLike | None = None,
     use_cache: bool = True,
@@ -151,7 +151,7 @@ def decompose(
 
     Args:
       mesh: an :class:`~jaxgws.mesh.ObjectMesh`, or anything :func:`jaxgws.load_mesh` accepts.
-      options: CoACD settings (part of the cache key).
+      options: CoACD settings (part of the cache key); default ``DecomposeOptions()``.
       cache_dir: cache folder; default from ``JAXGWS_CACHE_DIR`` or the user cache folder.
       use_cache: read and write the cache (False: always run CoACD, write nothing).
 
@@ -160,6 +160,7 @@ def decompose(
     """
     if not isinstance(mesh, ObjectMesh):
         mesh = load_mesh(mesh)
+    options = DecomposeOptions() if options is None else options
     _check_options(options)
     key = _key(mesh, options)
     path = os.path.join(cache_folder(cache_dir), f"{key}.npz")

@@ -180,12 +180,11 @@ def _joint_ctrl(model: Any, joint_ids: np.ndarray) -> np.ndarray:
     return ctrl
 
 
-def build_scene(
-    hand: Any, mesh: ObjectMesh | str, options: HoldOptions = HoldOptions()
-) -> HoldScene:
-    """Compile the hold test's MuJoCo scene for ``hand`` (a :class:`jaxgws.hands.Hand`) and ``mesh``."""
+def build_scene(hand: Any, mesh: ObjectMesh | str, options: HoldOptions | None = None) -> HoldScene:
+    """Compile the hold scene of ``hand`` (a :class:`jaxgws.hands.Hand`) and ``mesh``."""
     import mujoco
 
+    options = HoldOptions() if options is None else options
     _check_options(options)
     if not isinstance(mesh, ObjectMesh):
         mesh = load_mesh(mesh)
@@ -284,7 +283,7 @@ def _poses(hand: Any, poses: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def hold_test(
-    hand: Any, mesh: ObjectMesh | str, poses: Any, options: HoldOptions = HoldOptions()
+    hand: Any, mesh: ObjectMesh | str, poses: Any, options: HoldOptions | None = None
 ) -> HoldResult:
     """Run the hold test (module docstring) on each grasp of ``poses`` (a ``HandPose``, batch ``B``).
 
@@ -292,13 +291,14 @@ def hold_test(
       hand: a :class:`jaxgws.hands.Hand` (its ``xml_path``, joint names, ranges, open pose).
       mesh: the object, an :class:`~jaxgws.mesh.ObjectMesh` or anything ``load_mesh`` accepts.
       poses: wrist poses (object frame) and joint values, leading batch shape ``(...)`` flattened.
-      options: the protocol.
+      options: the protocol; default ``HoldOptions()``.
 
     Returns:
       :class:`HoldResult` with ``B = prod(batch shape)`` rows.
     """
     import mujoco
 
+    options = HoldOptions() if options is None else options
     pos, quat, joints = _poses(hand, poses)
     scene = build_scene(hand, mesh, options)
     data = mujoco.MjData(scene.model)
