@@ -24,13 +24,19 @@ HELP = "optimise grasps on a mesh surface by gradient ascent on Q"
 
 def configure(p: argparse.ArgumentParser) -> None:
     """Arguments of ``synth``."""
+    from jaxgws.hands.cli import configure_hand, contacts_arg  # hook: --hand (hand-level)
+
     p.add_argument("--mesh", required=True, help="bundled object id or mesh file")
-    p.add_argument("--contacts", type=int, default=3, help="contacts per grasp (default 3)")
+    p.add_argument(
+        "--contacts",
+        type=contacts_arg,
+        help="contacts per grasp (default 3), or geom names with --hand",
+    )
     p.add_argument("--batch", type=int, default=256, help="grasps optimised in parallel")
     p.add_argument("--steps", type=int, default=300, help="optimisation steps")
-    p.add_argument("--mu", type=float, default=0.3, help="friction coefficient (default 0.3)")
+    p.add_argument("--mu", type=float, help="friction coefficient (default 0.3; with --hand 0.5)")
     p.add_argument("--norm", choices=("linf", "l1"), default="linf")
-    p.add_argument("--torque-scale", type=float, default=1.0, help="lambda (1/m), default 1")
+    p.add_argument("--torque-scale", type=float, help="lambda (1/m), default 1 (--hand: 1/size)")
     p.add_argument(
         "--contact-model", choices=("hard", "soft"), default="hard",
         help="hard fingers, or soft ones with torsional friction (--torsion)",
@@ -67,11 +73,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="times the worst quarter of the batch restarts from the best grasps (0: never; "
         "default 8)",
     )  # fmt: skip
-    p.add_argument("--keep", type=int, default=1, help="best grasps written (default 1)")
+    p.add_argument("--keep", type=int, help="best grasps written (default 1; with --hand all)")
     p.add_argument("-o", "--output", default="best.npz", help="output .npz (default best.npz)")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
+    configure_hand(p)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -129,7 +136,9 @@ def _plots(mesh, res, best: int, mu: float, stem: str) -> list[str]:
 def _check_args(args: argparse.Namespace) -> tuple[str, float]:
     """Every option checked before any work; returns ``(contact_model, torsion)``."""
     from jaxgws.cli import check_number, check_output, contact_model_args
+    from jaxgws.hands.cli import contact_mode_defaults
 
+    contact_mode_defaults(args)
     if args.contacts < 2:
         raise _error(f"--contacts must be >= 2, got {args.contacts}")
     for name in ("batch", "steps", "keep", "reseed_starts"):
@@ -165,6 +174,10 @@ def _check_args(args: argparse.Namespace) -> tuple[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``synth``; returns the exit status."""
+    if args.hand is not None:  # hook: hand-level synthesis lives in jaxgws.hands.cli
+        from jaxgws.hands.cli import run as run_hand
+
+        return run_hand(args)
     contact_model, torsion = _check_args(args)
     region = None
     if args.box is not None:
