@@ -1,0 +1,134 @@
+"""Hand-level grasp synthesis: exact-Q loop against the frictionless energy and random poses.
+
+For each hand (Allegro, parallel jaw) and YCB object, in one run on one machine:
+
+- ``exact_q``: :func:`jaxgws.hands.synthesize` with the exact Ferrari-Canny Q in the energy;
+- ``frictionless``: the same loop with DexGraspNet's frictionless force-closure energy
+  (``|| G c ||``, unit normal forces) in place of Q;
+- ``sampled``: :func:`jaxgws.hands.sample_poses`, random feasible poses ranked by Q.
+
+Each method gets ``batch`` grasps. Per method: wall time per grasp (the loop's own ``wall_s``; with
+``--warm`` a first call of the same shape compiles and the second is timed), share of force-closure
+grasps, median and best exact Q (L-inf, mu 0.5, lam = 1 / object size: the loop's defaults), the
+largest penetration of the hand's collision spheres (mm), and the share that holds in the MuJoCo
+hold test (:mod:`jaxgws.hands.hold`, default protocol). Writes
+``benchmarks/results/hand_synthesis.json`` as ``{hand: {object: {method: {...}}}}`` and a Markdown
+table beside it. Run: ``python benchmarks/hand_synthesis.py [--batch 64 --warm]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from jaxgws.grasp_files import atomic_write  # noqa: E402
+from jaxgws.hands import HandSynthesisOptions, load, sample_poses, synthesize  # noqa: E402
+from jaxgws.hands.decompose import decompose  # noqa: E402
+from jaxgws.hands.hold import HoldOptions, hold_test  # noqa: E402
+from jaxgws.mesh import load_mesh  # noqa: E402
+
+HANDS = ("allegro", "parallel-jaw")
+OBJECTS = ("004_sugar_box", "006_mustard_bottle", "005_tomato_soup_can")
+METHODS = ("exact_q", "frictionless", "sampled")
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def _call(hand, mesh, method: str, batch: int, seed: int, options):
+    if method == "sampled":
+        return sample_poses(hand, mesh, batch, seed)
+    return synthesize(hand, mesh, batch=batch, energy=method, seed=seed, options=options)
+
+
+def run_method(hand, mesh, method: str, args: argparse.Namespace) -> dict:
+    options = (
+        HandSynthesisOptions() if args.steps is None else HandSynthesisOptions(steps=args.steps)
+    )
+    first = time.perf_counter()
+    res = _call(hand, mesh, method, args.batch, args.seed, options)
+    first = time.perf_counter() - first
+    if args.warm:  # same shapes, another seed: compiled programs are reused
+        res = _call(hand, mesh, method, args.batch, args.seed + 1, options)
+    start = time.perf_counter()
+    held = hold_test(hand, mesh, res.poses, HoldOptions())
+    hold_s = time.perf_counter() - start
+    q = np.asarray(res.q)
+    pen_mm = 1e3 * np.asarray(res.penetration_m)
+    return {
+        "hold": float(held.holds.mean()),
+        "force_closure": float(np.mean(q > 0)),
+        "median_q": float(np.median(q)),
+        "best_q": float(q.max()),
+        "max_penetration_mm": float(pen_mm.max()),
+        "s_per_grasp": float(res.wall_s / args.batch),
+        "batch": args.batch,
+        "timed_after_compile": bool(args.warm),
+        "first_call_s": first,
+        "median_penetration_mm": float(np.median(pen_mm)),
+        "hold_of_penetration_le_2mm": float(held.holds[pen_mm <= 2.0].mean())
+        if np.any(pen_mm <= 2.0)
+        else 0.0,
+        "hold_test_s_per_grasp": hold_s / args.batch,
+    }
+
+
+def table(results: dict) -> str:
+    head = (
+        "| hand | object | method | hold | force closure | median Q | best Q | "
+        "max pen. (mm) | s/grasp |\n|---|---|---|---|---|---|---|---|---|\n"
+    )
+    rows = []
+    for hand, objects in results.items():
+        for obj, methods in objects.items():
+            for method, r in methods.items():
+                rows.append(
+                    f"| {hand} | {obj} | {method} | {r['hold']:.0%} | {r['force_closure']:.0%} | "
+                    f"{r['median_q']:.3g} | {r['best_q']:.3g} | {r['max_penetration_mm']:.1f} | "
+                    f"{r['s_per_grasp']:.3f} |"
+                )
+    return head + "\n".join(rows) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--steps", type=int, default=None, help="loop steps (default: the loop's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--warm", action="store_true", help="time a second, compiled call")
+    p.add_argument("--hands", nargs="+", default=list(HANDS))
+    p.add_argument("--objects", nargs="+", default=list(OBJECTS))
+    p.add_argument("--note", default="", help="a line for the Markdown file (machine, load)")
+    p.add_argument("--out", default=os.path.join(RESULTS, "hand_synthesis.json"))
+    args = p.parse_args()
+    results: dict = {}
+    for hand_name in args.hands:
+        hand = load(hand_name)
+        for obj in args.objects:
+            mesh = load_mesh(obj)
+            decompose(mesh)  # the hold test's convex pieces, cached before any timing
+            for method in METHODS:
+                r = run_method(hand, mesh, method, args)
+                results.setdefault(hand_name, {}).setdefault(obj, {})[method] = r
+                print(hand_name, obj, method, json.dumps(r), flush=True)
+                atomic_write(args.out, lambda fh: fh.write(json.dumps(results, indent=1).encode()))
+    meta = (
+        f"batch {args.batch}, steps {args.steps or 'default'}, seed {args.seed}, "
+        f"{'timed after compile' if args.warm else 'compile included'}; "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores. {args.note}"
+    )
+    md = args.out[: -len(".json")] + ".md"
+    text = f"# Hand-level synthesis\n\n{meta}\n\n{table(results)}"
+    atomic_write(md, lambda fh: fh.write(text.encode()))
+    print(f"wrote {args.out}, {md}")
+
+
+if __name__ == "__main__":
+    main()
