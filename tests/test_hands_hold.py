@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -13,26 +12,17 @@ pytest.importorskip("coacd")
 
 from scipy.spatial import ConvexHull  # noqa: E402
 
+from jaxgws.cli import main  # noqa: E402
+from jaxgws.hands import HandPose, hold, load  # noqa: E402
 from jaxgws.hands import decompose as dec  # noqa: E402
-from jaxgws.hands import hold  # noqa: E402
 from jaxgws.mesh import load_mesh  # noqa: E402
 
-JAW_XML = os.path.join(os.path.dirname(hold.__file__), "assets", "parallel_jaw.xml")
 QUICK = dec.DecomposeOptions(resolution=300, mcts_iterations=10, mcts_nodes=4, max_hull_vertices=32)
 
 
-class _Jaw(NamedTuple):
-    xml_path: str = JAW_XML
-    joint_names: tuple = ("left_slide", "right_slide")
-    joint_low: np.ndarray = np.zeros(2)
-    joint_high: np.ndarray = np.full(2, 0.055)
-    default_open: np.ndarray = np.full(2, 0.055)
-
-
-class _Pose(NamedTuple):
-    wrist_pos: np.ndarray
-    wrist_quat: np.ndarray
-    joints: np.ndarray
+@pytest.fixture(scope="module")
+def jaw():
+    return load("parallel-jaw")
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +37,7 @@ def ring():
     return load_mesh(trimesh.creation.annulus(r_min=0.03, r_max=0.05, height=0.03, sections=16))
 
 
-def _jaw_on_box(mesh, half_open=None, away=0.0) -> _Pose:
+def _jaw_on_box(mesh, half_open=None, away=0.0) -> HandPose:
     """Jaw closing along the box's x across its middle, approaching from +y; pads at the com."""
     lo, hi = mesh.trimesh.bounds
     centre = np.array([(lo[0] + hi[0]) / 2, mesh.com[1], mesh.com[2]])
@@ -55,11 +45,11 @@ def _jaw_on_box(mesh, half_open=None, away=0.0) -> _Pose:
     pos = centre - turn @ np.array([0, 0, 0.065]) + np.array([0, away, 0])
     quat = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])
     joints = np.full(2, (hi[0] - lo[0]) / 2 if half_open is None else half_open)
-    return _Pose(pos, quat, joints)
+    return HandPose(pos, quat, joints)
 
 
-def _stack(*poses: _Pose) -> _Pose:
-    return _Pose(*(np.stack(field) for field in zip(*poses, strict=True)))
+def _stack(*poses: HandPose) -> HandPose:
+    return HandPose(*(np.stack(field) for field in zip(*poses, strict=True)))
 
 
 def test_pieces_are_convex_and_cover_the_ring(ring, cache):
@@ -128,14 +118,14 @@ def box():
     return load_mesh("004_sugar_box")
 
 
-def test_jaw_across_the_box_holds_off_centre_turns_open_jaw_away_drops(box, cache):
+def test_jaw_across_the_box_holds_off_centre_turns_open_jaw_away_drops(jaw, box, cache):
     good = _jaw_on_box(box)
     # 7 cm above the com, the weight along y twists the box about the pads' normal: torsional
     # friction (0.005 m x the squeeze) cannot resist that torque.
     off = good._replace(wrist_pos=good.wrist_pos + np.array([0, 0, 0.07]))
     open_far = _jaw_on_box(box, half_open=0.055, away=0.3)
     opts = hold.HoldOptions(cache_dir=cache)
-    res = hold.hold_test(_Jaw(), box, _stack(good, off, open_far), opts)
+    res = hold.hold_test(jaw, box, _stack(good, off, open_far), opts)
     assert res.shift_m.shape == res.turn_deg.shape == (3, 6)
     assert res.holds.tolist() == [True, False, False]
     assert res.shift_m[0].max() < 0.005 and res.turn_deg[0].max() < 5
@@ -143,21 +133,120 @@ def test_jaw_across_the_box_holds_off_centre_turns_open_jaw_away_drops(box, cach
     assert res.shift_m[2].min() > 0.02  # nothing holds it: it drifts off in every direction
 
 
-def test_hold_scene_mass_from_density(box, cache):
-    scene = hold.build_scene(_Jaw(), box, hold.HoldOptions(density=500.0, cache_dir=cache))
+def test_hold_scene_mass_from_density(jaw, box, cache):
+    scene = hold.build_scene(jaw, box, hold.HoldOptions(density=500.0, cache_dir=cache))
     assert scene.mass == pytest.approx(500.0 * box.trimesh.volume, rel=1e-9)
     np.testing.assert_allclose(scene.com, box.com, atol=1e-9)
     assert scene.model.body_mass[scene.object_body] == pytest.approx(scene.mass, rel=1e-9)
     assert (scene.joint_ctrl >= 0).all()
 
 
-def test_hold_input_errors(box, cache):
+def test_hold_input_errors(jaw, box, cache):
     pose = _jaw_on_box(box)
     with pytest.raises(ValueError, match="joints"):
-        hold.hold_test(_Jaw(), box, pose._replace(joints=np.zeros(3)))
+        hold.hold_test(jaw, box, pose._replace(joints=np.zeros(3)))
     with pytest.raises(ValueError, match="wrist_quat"):
-        hold.hold_test(_Jaw(), box, pose._replace(wrist_quat=np.zeros(4)))
+        hold.hold_test(jaw, box, pose._replace(wrist_quat=np.zeros(4)))
     with pytest.raises(ValueError, match="NaN"):
-        hold.hold_test(_Jaw(), box, pose._replace(wrist_pos=np.full(3, np.nan)))
+        hold.hold_test(jaw, box, pose._replace(wrist_pos=np.full(3, np.nan)))
     with pytest.raises(ValueError, match="friction"):
-        hold.hold_test(_Jaw(), box, pose, hold.HoldOptions(friction=-1.0, cache_dir=cache))
+        hold.hold_test(jaw, box, pose, hold.HoldOptions(friction=-1.0, cache_dir=cache))
+
+
+def test_scene_mounts_the_hand_frame_at_the_wrist_pose(box, cache):
+    import mujoco
+    from scipy.spatial.transform import Rotation
+
+    hand = load("allegro")
+    rng = np.random.default_rng(1)
+    quat = rng.normal(size=4)
+    quat /= np.linalg.norm(quat)
+    joints = hand.joint_low + rng.uniform(size=len(hand.joint_low)) * (
+        hand.joint_high - hand.joint_low
+    )
+    pos = np.array([0.1, -0.05, 0.2])
+    scene = hold.build_scene(hand, box, hold.HoldOptions(cache_dir=cache))
+    data = mujoco.MjData(scene.model)
+    data.mocap_pos[0], data.mocap_quat[0] = pos, quat
+    data.qpos[scene.joint_qpos] = joints
+    mujoco.mj_kinematics(scene.model, data)
+    own = mujoco.MjData(hand.mj_model)  # the hand alone, in its file's frame
+    own.qpos[:] = joints
+    mujoco.mj_kinematics(hand.mj_model, own)
+    turn = Rotation.from_quat(np.roll(quat, -1))  # scipy wants x, y, z, w
+    for g in hand.contact_geoms:
+        ours = scene.model.geom(hold.HAND_PREFIX + hand.mj_model.geom(g).name).id
+        np.testing.assert_allclose(
+            data.geom_xpos[ours], turn.apply(own.geom_xpos[g]) + pos, atol=1e-12
+        )
+    assert (scene.joint_ctrl >= 0).all()
+
+
+def test_cli_hand_writes_grasps_best_first_and_a_picture(jaw, box, tmp_path, monkeypatch):
+    from jaxgws.hands import HandSynthesisResult
+    from jaxgws.hands import cli as hand_cli
+
+    monkeypatch.setenv(dec.CACHE_ENV, str(tmp_path / "cache"))
+    poses = _stack(_jaw_on_box(box, half_open=0.055, away=0.3), _jaw_on_box(box))
+    fake = HandSynthesisResult(
+        poses=poses,
+        contacts=np.zeros((2, 2, 3)),
+        normals=np.tile([1.0, 0, 0], (2, 2, 1)),
+        q=np.array([0.2, 0.1]),  # the dropped grasp has the higher Q: holds must rank first
+        force_closure=np.array([True, True]),
+        penetration_m=np.zeros(2),
+        distance_m=np.zeros(2),
+        wall_s=1.0,
+    )
+    monkeypatch.setattr(hand_cli, "_synthesize", lambda args, hand, mesh: fake)
+    out = tmp_path / "g.npz"
+    argv = ["synth", "--hand", "parallel-jaw", "--mesh", "004_sugar_box", "--batch", "2"]
+    assert main([*argv, "--quiet", "-o", str(out)]) == 0
+    with np.load(out) as f:
+        assert f["holds"].tolist() == [True, False]
+        np.testing.assert_allclose(f["wrist_pos"][0], poses.wrist_pos[1])
+        assert f["q"].tolist() == [0.1, 0.2]
+        assert f["shift_m"].shape == (2, 6) and f["joints"].shape == (2, 2)
+        assert f["contact_names"].tolist() == ["left_pad", "right_pad"]
+    assert (tmp_path / "g.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--contacts", "3"], "takes geom names"),
+        (["--contacts", "left_pad,thumb"], "no geom named 'thumb'"),
+        (["--hand", "nosuch"], "hand must be one of"),
+        (["--box", "0", "0", "0", "1", "1", "1"], "--box is for contact-level"),
+        (["--density", "-1"], "--density must be > 0"),
+        (["--keep", "0"], "--keep must be >= 1"),
+    ],
+)
+def test_cli_hand_errors_are_one_line(extra, message, tmp_path, capsys):
+    argv = [
+        "synth",
+        "--hand",
+        "parallel-jaw",
+        "--mesh",
+        "004_sugar_box",
+        "-o",
+        str(tmp_path / "g.npz"),
+    ]
+    if extra[0] == "--hand":
+        argv[1:3] = extra
+    else:
+        argv += extra
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not (tmp_path / "g.npz").exists()
+
+
+def test_cli_contact_names_need_a_hand(tmp_path, capsys):
+    assert (
+        main(
+            ["synth", "--mesh", "004_sugar_box", "--contacts", "a,b", "-o", str(tmp_path / "g.npz")]
+        )
+        == 2
+    )
+    assert "need --hand" in capsys.readouterr().err
