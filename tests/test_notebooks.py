@@ -12,7 +12,13 @@ from nbclient import NotebookClient
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
-EXPECTED = ("01_quickstart", "02_paper_reproduction", "03_grasp_synthesis", "04_wrench_space")
+EXPECTED = (
+    "01_quickstart",
+    "02_paper_reproduction",
+    "03_grasp_synthesis",
+    "04_wrench_space",
+    "05_hand_synthesis",
+)
 TIMEOUT_S = 120
 
 
