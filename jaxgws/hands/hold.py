@@ -152,18 +152,19 @@ def _object_body(spec: Any, mesh: ObjectMesh, pieces: ConvexPieces, options: Hol
 
 
 def _mount_hand(spec: Any, xml_path: str, friction: float) -> None:
-    """Attach the hand file's first body, its world frame on a mocap body named ``wrist``."""
+    """Attach the hand file's bodies, its world frame on a mocap body named ``wrist``."""
     import mujoco
 
     hand = mujoco.MjSpec.from_file(xml_path)
-    root = hand.worldbody.first_body()
-    if root is None:
+    roots = list(hand.worldbody.bodies)
+    if not roots:
         raise ValueError(f"{xml_path}: the hand file has no body")
     wrist = spec.worldbody.add_body(name="wrist", mocap=True)
-    wrist.add_frame().attach_body(root, HAND_PREFIX, "")
-    for geom in spec.geoms:
-        if geom.name.startswith(HAND_PREFIX) or geom.name == "":
-            geom.friction[0] = friction
+    frame = wrist.add_frame()
+    for root in roots:
+        frame.attach_body(root, HAND_PREFIX, "")
+    for geom in wrist.find_all(mujoco.mjtObj.mjOBJ_GEOM):
+        geom.friction[0] = friction
 
 
 def _joint_ctrl(model: Any, joint_ids: np.ndarray) -> np.ndarray:
