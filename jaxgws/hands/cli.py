@@ -126,7 +126,7 @@ def _synthesize(args: argparse.Namespace, hand, mesh):
         fields["lr"] = args.lr
     options = HandSynthesisOptions()._replace(**fields)
     if args.method == "sampled":
-        return sample_poses(hand, mesh, args.batch, args.seed)
+        return sample_poses(hand, mesh, args.batch, args.seed, options=options)
     return synthesize(
         hand, mesh, batch=args.batch, energy=args.method, seed=args.seed, options=options
     )
@@ -151,7 +151,8 @@ def _arrays(args, hand, mesh, res, held, order) -> dict:
         com=np.asarray(mesh.com),
         mu=np.float64(args.mu),
         method=np.array(args.method),
-        s_per_grasp=np.float64(res.wall_s / len(order)),
+        torque_scale=np.float64(args.torque_scale or 1.0 / mesh.length),
+        s_per_grasp=np.float64(res.wall_s / args.batch),
     )
     if held is not None:
         arrays.update(
