@@ -8,7 +8,8 @@ For each hand (Allegro, parallel jaw) and YCB object, in one run on one machine:
 - ``sampled``: :func:`jaxgws.hands.sample_poses`, random feasible poses ranked by Q.
 
 Each method gets ``batch`` grasps. Per method: wall time per grasp (the loop's own ``wall_s``; with
-``--warm`` a first call of the same shape compiles and the second is timed), share of force-closure
+``--warm`` a first call of the same shape compiles, into XLA's disk cache, and the second is
+timed), share of force-closure
 grasps, median and best exact Q (L-inf, mu 0.5, lam = 1 / object size: the loop's defaults), the
 largest penetration of the hand's collision spheres (mm), and the share that holds in the MuJoCo
 hold test (:mod:`jaxgws.hands.hold`, default protocol). Writes
@@ -108,6 +109,11 @@ def main() -> None:
     p.add_argument("--note", default="", help="a line for the Markdown file (machine, load)")
     p.add_argument("--out", default=os.path.join(RESULTS, "hand_synthesis.json"))
     args = p.parse_args()
+    if args.warm:  # the loop jits a fresh closure per call: XLA's disk cache makes the 2nd cheap
+        import tempfile
+
+        jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="jaxgws-bench-"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     results: dict = {}
     for hand_name in args.hands:
         hand = load(hand_name)

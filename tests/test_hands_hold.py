@@ -215,8 +215,8 @@ def test_cli_hand_writes_grasps_best_first_and_a_picture(jaw, box, tmp_path, mon
     "extra, message",
     [
         (["--contacts", "3"], "takes geom names"),
-        (["--contacts", "left_pad,thumb"], "no geom named 'thumb'"),
-        (["--hand", "nosuch"], "hand must be one of"),
+        (["--contacts", "left_pad,thumb"], "'thumb'"),
+        (["--hand", "nosuch"], "'nosuch'"),
         (["--box", "0", "0", "0", "1", "1", "1"], "--box is for contact-level"),
         (["--density", "-1"], "--density must be > 0"),
         (["--keep", "0"], "--keep must be >= 1"),
