@@ -124,16 +124,19 @@ def main() -> None:
                 r = run_method(hand, mesh, method, args)
                 results.setdefault(hand_name, {}).setdefault(obj, {})[method] = r
                 print(hand_name, obj, method, json.dumps(r), flush=True)
-                atomic_write(args.out, lambda fh: fh.write(json.dumps(results, indent=1).encode()))
+                write(results, args)  # after every method: an interrupted run keeps its rows
+    print(f"wrote {args.out} and its .md")
+
+
+def write(results: dict, args: argparse.Namespace) -> None:
+    atomic_write(args.out, lambda fh: fh.write(json.dumps(results, indent=1).encode()))
     meta = (
         f"batch {args.batch}, steps {args.steps or 'default'}, seed {args.seed}, "
         f"{'timed after compile' if args.warm else 'compile included'}; "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores. {args.note}"
     )
-    md = args.out[: -len(".json")] + ".md"
     text = f"# Hand-level synthesis\n\n{meta}\n\n{table(results)}"
-    atomic_write(md, lambda fh: fh.write(text.encode()))
-    print(f"wrote {args.out}, {md}")
+    atomic_write(args.out[: -len(".json")] + ".md", lambda fh: fh.write(text.encode()))
 
 
 if __name__ == "__main__":
