@@ -10,6 +10,8 @@
   Frame: the palm frame of the URDF; fingers extend along +z, flex about +y and so close towards +x
   (the palm faces +x). The root body has no joint: the wrist pose is applied outside this file.
   Contact geoms: ff_tip, mf_tip, rf_tip, th_tip (spheres on the fingertip pads).
+  Position actuators: kp 20 N m/rad, at most 5 N m, stronger than the real motors (about 0.7 N m)
+  so that a squeeze of a tenth of a joint range presses a 0.6 kg object firmly.
 -->
 <mujoco model="allegro_right">
   <compiler angle="radian" autolimits="true"/>
@@ -18,7 +20,7 @@
   <default>
     <default class="allegro">
       <joint axis="0 1 0" damping="0.1" armature="0.001"/>
-      <position kp="3" forcerange="-0.7 0.7"/>
+      <position kp="20" forcerange="-5 5"/>
       <geom density="800" friction="1 0.01 0.0001" condim="4" rgba="0.25 0.25 0.25 1"/>
       <default class="tip">
         <geom type="sphere" size="0.012" rgba="0.9 0.9 0.9 1"/>
