@@ -70,7 +70,7 @@ class HandSynthesisOptions(NamedTuple):
     exact_every: int = 5
     mu: float = 0.5
     torque_scale: float | None = None
-    w_q: float = 1.0
+    w_q: float = 10.0
     w_distance: float = 100.0
     w_penetration: float = 300.0
     ramp: float = 9.0
@@ -320,7 +320,7 @@ def _static(hand: Hand, mesh: Any, opts: HandSynthesisOptions) -> _Static:
 
 def _params(pose: HandPose, hand: Hand) -> _Params:
     span = hand.joint_high - hand.joint_low
-    frac = np.clip((np.asarray(pose.joints) - hand.joint_low) / span, 1e-3, 1 - 1e-3)
+    frac = np.clip((np.asarray(pose.joints) - hand.joint_low) / span, 0.02, 0.98)
     dtype = jnp.zeros(()).dtype
     return _Params(
         jnp.asarray(100.0 * np.asarray(pose.wrist_pos), dtype),

@@ -204,7 +204,9 @@ def load(
     elif spec is not None:
         open_pose = high.copy()
     else:
-        open_pose = np.clip(np.asarray(model.qpos0, np.float64), low, high)
+        open_pose = np.asarray(model.qpos0, np.float64)
+    # Kept off the limits: the loop's sigmoid joints would start with a vanishing gradient there.
+    open_pose = np.clip(open_pose, low + 0.1 * (high - low), high - 0.1 * (high - low))
     colliding = [
         g
         for g in range(model.ngeom)
