@@ -11,6 +11,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import jaxgws  # noqa: E402
 from jaxgws.hands import HandPose, HandSynthesisOptions, load, synthesize  # noqa: E402
+from jaxgws.hands import loop as L  # noqa: E402
 from jaxgws.hands.field import build_field, exact_query, query  # noqa: E402
 from jaxgws.hands.kinematics import forward, local_frames  # noqa: E402
 from jaxgws.hands.loop import initial_poses, rescore  # noqa: E402
@@ -118,11 +119,13 @@ def test_field_against_trimesh(mustard):
 
 
 def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
-    opts = HandSynthesisOptions(steps=30, nodes=24, w_q=10.0)
+    # The frictionless energy keeps this test cheap (no exact solver compiled into the loop);
+    # the exact-Q energy's gradient chain is checked below, the re-scored Q here is exact.
+    opts = HandSynthesisOptions(steps=30, nodes=24)
     start = rescore(
         allegro, mustard, initial_poses(allegro, mustard, 6, 3, opts.init_depth), opts, 0.0
     )
-    res = synthesize(allegro, mustard, batch=6, seed=3, options=opts)
+    res = synthesize(allegro, mustard, batch=6, seed=3, energy="frictionless", options=opts)
     assert res.q.shape == (6,) and res.contacts.shape == (6, 4, 3)
     assert res.q.mean() > start.q.mean() + 0.01
     assert res.penetration_m.max() < 0.003
@@ -130,6 +133,36 @@ def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
     assert np.all(
         (res.poses.joints >= allegro.joint_low) & (res.poses.joints <= allegro.joint_high)
     )
+
+
+def test_exact_q_energy_gradient_reaches_wrist_and_joints(allegro, mustard):
+    opts = HandSynthesisOptions(nodes=24)
+    field = build_field(mustard, nodes=24)
+    st = L._static(allegro, mustard, opts)
+    prm = L._params(initial_poses(allegro, mustard, 1, 5, 0.03), allegro)
+    prm = jax.tree_util.tree_map(lambda x: x[0], prm)
+    u = jnp.asarray([0.3, -0.2, 0.5, 0.1, 0.4, -0.3])
+    u = u / jnp.linalg.norm(u)
+
+    def energy(p):
+        return L._energy_one(p, u, 1.0, allegro, field, st, (opts, "exact_q"))[0]
+
+    both = jax.jit(jax.value_and_grad(energy))  # one program for the gradient and the values
+    grad = both(prm)[1]
+
+    def f(p):
+        return both(p)[0]
+
+    eps = 1e-6
+    for name in ("pos_cm", "quat", "theta"):
+        g = np.asarray(getattr(grad, name))
+        assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
+        for k in np.argsort(-np.abs(g))[:2]:
+            x = np.asarray(getattr(prm, name))
+            hi = prm._replace(**{name: jnp.asarray(x + eps * (np.arange(x.size) == k))})
+            lo = prm._replace(**{name: jnp.asarray(x - eps * (np.arange(x.size) == k))})
+            fd = (float(f(hi)) - float(f(lo))) / (2 * eps)
+            np.testing.assert_allclose(g[k], fd, rtol=1e-3, atol=1e-6)
 
 
 def test_bad_input(allegro, mustard, tmp_path):
