@@ -275,7 +275,8 @@ def hand_axes(hand: Hand) -> tuple[np.ndarray, np.ndarray]:
     The approach axis points from the root origin to the grasp centre, except for the bundled
     Allegro hand, whose palm faces +x.
     """
-    frames = local_frames(hand, jnp.asarray(hand.default_open))
+    # Jitted: MJX kinematics run eagerly dispatch op by op (seconds per call).
+    frames = jax.jit(lambda q: local_frames(hand, q))(jnp.asarray(hand.default_open))
     centre = np.asarray(frames.pos)[list(hand.contact_geoms)].mean(axis=0)
     if hand.name == "allegro":
         return centre, np.array([1.0, 0.0, 0.0])
