@@ -67,7 +67,7 @@ class HandSynthesisOptions(NamedTuple):
 
     steps: int = 200
     lr: float = 0.05
-    exact_every: int = 5
+    exact_every: int = 10
     mu: float = 0.5
     torque_scale: float | None = None
     w_q: float = 10.0
