@@ -2,7 +2,8 @@
 
 Random open hands around the object (the same placement as :func:`jaxgws.hands.synthesize`) close
 their fingers with the synthesis loop run on the distance and penetration terms only (no quality
-term), then every pose is re-scored with the exact Q and the batch is returned best first.
+term), then every pose is re-scored with the exact Q and the batch is returned best first: the
+feasible poses (penetration at most ``max_penetration_m``) by Q, then the others by penetration.
 """
 
 from __future__ import annotations
@@ -25,11 +26,18 @@ def _take(res: HandSynthesisResult, order: np.ndarray) -> HandSynthesisResult:
 
 
 def sample_poses(
-    hand: Hand, mesh: Any, count: int, seed: int = 0, options: HandSynthesisOptions | None = None
+    hand: Hand,
+    mesh: Any,
+    count: int,
+    seed: int = 0,
+    options: HandSynthesisOptions | None = None,
+    max_penetration_m: float = 0.002,
 ) -> HandSynthesisResult:
-    """``count`` random feasible poses of ``hand`` on ``mesh``, sorted by exact Q (best first)."""
+    """``count`` random poses of ``hand`` on ``mesh``, fingers closed, feasible ones first by Q."""
     opts = HandSynthesisOptions(steps=60) if options is None else options
     res = synthesize(
         hand, mesh, batch=count, energy="frictionless", seed=seed, options=opts._replace(w_q=0.0)
     )
-    return _take(res, np.argsort(-res.q, kind="stable"))
+    feasible = res.penetration_m <= max_penetration_m
+    key = np.where(feasible, res.q, -1.0 - res.penetration_m)
+    return _take(res, np.argsort(-key, kind="stable"))
