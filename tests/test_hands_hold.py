@@ -121,14 +121,14 @@ def box():
 def test_jaw_across_the_box_holds_off_centre_turns_open_jaw_away_drops(jaw, box, cache):
     good = _jaw_on_box(box)
     # 7 cm above the com, the weight along y twists the box about the pads' normal: torsional
-    # friction (0.005 m x the squeeze) cannot resist that torque.
+    # friction over the pad faces (60 N each) cannot resist 25 N x 0.07 m.
     off = good._replace(wrist_pos=good.wrist_pos + np.array([0, 0, 0.07]))
     open_far = _jaw_on_box(box, half_open=0.055, away=0.3)
-    opts = hold.HoldOptions(cache_dir=cache)
+    opts = hold.HoldOptions(density=4000.0, cache_dir=cache)  # 2.55 kg
     res = hold.hold_test(jaw, box, _stack(good, off, open_far), opts)
     assert res.shift_m.shape == res.turn_deg.shape == (3, 6)
     assert res.holds.tolist() == [True, False, False]
-    assert res.shift_m[0].max() < 0.005 and res.turn_deg[0].max() < 5
+    assert res.shift_m[0].max() < 0.01 and res.turn_deg[0].max() < 5
     assert res.turn_deg[1, 2:4].min() > 15  # +-y: the turn is what fails it
     assert res.shift_m[2].min() > 0.02  # nothing holds it: it drifts off in every direction
 

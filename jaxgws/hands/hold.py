@@ -6,9 +6,10 @@ Protocol (MuJoCo C, one scene per hand and object, grasps run one after another)
    (:mod:`jaxgws.hands.decompose`); its mass is ``density`` x the mesh volume, its centre of mass
    and inertia those of the solid mesh. It starts at rest in the mesh frame.
 2. The hand's MJCF world frame is mounted on a mocap body at the wrist pose (``wrist_quat`` maps
-   the hand frame to the object frame), its joints start at the pose's values, and each position
-   actuator's target is set past the pose, away from the open hand, by ``squeeze`` x the joint's
-   range: the fingers press on the object.
+   the hand frame to the object frame) and its joints start at the pose's values. The position
+   actuators' targets close the hand past the contacts: the joint change (damped least squares on
+   the contact geoms' Jacobians) that would move each contact geom within reach to ``squeeze``
+   metres beyond its nearest point of the object (MuJoCo's ``mj_geomDistance``).
 3. Every contact has sliding friction ``friction`` (the hand's torsional and rolling coefficients
    stay as its file sets them); elliptic cones, ``impratio``, the implicit-fast integrator at
    ``timestep``. No gravity acts on the hand (its actuators hold it); the object's weight is a force
@@ -16,7 +17,8 @@ Protocol (MuJoCo C, one scene per hand and object, grasps run one after another)
 4. ``settle_s`` seconds of squeeze without weight, then, from that state, the weight along +x, -x,
    +y, -y, +z, -z in turn (each run from the settled state) for ``hold_s`` seconds.
 5. The grasp holds when in every direction the centre of mass stays within ``max_shift_m`` of where
-   it started and the object turns less than ``max_turn_deg``. A run stops once both limits are
+   the squeeze left it and the object turns less than ``max_turn_deg`` from there (``settle_shift_m``
+   reports how far the squeeze itself moved it). A run stops once both limits are
    exceeded, so values past the limits are lower bounds.
 """
 
@@ -34,6 +36,8 @@ DIRECTIONS = np.array(
     [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64
 )  # the weight's direction in each run, object frame
 _CHECK_EVERY_S = 0.05  # how often a run samples the object's pose
+_REACH_M = 0.05  # contact geoms farther than this from the object are not squeezed
+_DAMPING = 1e-4  # damped least squares (m^2 per rad^2): joints the contacts barely move stay
 
 
 class HoldOptions(NamedTuple):
@@ -43,7 +47,7 @@ class HoldOptions(NamedTuple):
       timestep: MuJoCo step (s).
       friction: sliding friction coefficient of every contact.
       density: object density (kg/m^3) that turns the mesh volume into a mass.
-      squeeze: how far past the pose each actuator target sits, as a fraction of the joint range.
+      squeeze: how far past the object's surface (m) the actuator targets press each contact geom.
       settle_s: squeeze time before any weight acts (s).
       hold_s: time the weight pulls along each direction (s).
       gravity: magnitude of the weight's acceleration (m/s^2).
@@ -57,7 +61,7 @@ class HoldOptions(NamedTuple):
     timestep: float = 0.002
     friction: float = 0.5
     density: float = 1000.0
-    squeeze: float = 0.1
+    squeeze: float = 0.01
     settle_s: float = 0.25
     hold_s: float = 1.0
     gravity: float = 9.81
@@ -73,13 +77,15 @@ class HoldResult(NamedTuple):
 
     Attributes:
       holds: ``(B,)`` bool, every direction within both limits.
-      shift_m: ``(B, 6)`` largest centre-of-mass travel from the start during each run (m).
-      turn_deg: ``(B, 6)`` largest rotation from the start during each run (degrees).
+      shift_m: ``(B, 6)`` largest centre-of-mass travel from the settled pose during each run (m).
+      turn_deg: ``(B, 6)`` largest rotation from the settled pose during each run (degrees).
+      settle_shift_m: ``(B,)`` centre-of-mass travel during the squeeze, before any weight (m).
     """
 
     holds: np.ndarray
     shift_m: np.ndarray
     turn_deg: np.ndarray
+    settle_shift_m: np.ndarray
 
 
 class HoldScene(NamedTuple):
@@ -91,6 +97,9 @@ class HoldScene(NamedTuple):
       object_qpos: ``(7,)`` qpos addresses of the object's free joint.
       joint_qpos: ``(J,)`` qpos addresses of the hand's joints, in the hand's joint order.
       joint_ctrl: ``(J,)`` actuator id driving each joint, -1 where none does.
+      joint_dof: ``(J,)`` dof addresses of the hand's joints.
+      contact_geoms: ``(n,)`` geom ids of the hand's contact geoms.
+      object_geoms: ``(K,)`` geom ids of the object's convex pieces.
       mass: object mass (kg).
       com: ``(3,)`` object centre of mass in the object frame (m).
     """
@@ -100,6 +109,9 @@ class HoldScene(NamedTuple):
     object_qpos: np.ndarray
     joint_qpos: np.ndarray
     joint_ctrl: np.ndarray
+    joint_dof: np.ndarray
+    contact_geoms: np.ndarray
+    object_geoms: np.ndarray
     mass: float
     com: np.ndarray
 
@@ -203,22 +215,57 @@ def build_scene(hand: Any, mesh: ObjectMesh | str, options: HoldOptions | None =
         [model.joint(HAND_PREFIX + name).id for name in hand.joint_names], dtype=np.int64
     )
     body = model.body("object").id
+    contacts = [model.geom(HAND_PREFIX + name).id for name in hand.contact_names]
     return HoldScene(
         model=model,
         object_body=body,
         object_qpos=model.jnt_qposadr[model.body_jntadr[body]] + np.arange(7),
         joint_qpos=model.jnt_qposadr[joint_ids],
         joint_ctrl=_joint_ctrl(model, joint_ids),
+        joint_dof=model.jnt_dofadr[joint_ids],
+        contact_geoms=np.array(contacts, dtype=np.int64),
+        object_geoms=np.nonzero(model.geom_bodyid == body)[0],
         mass=mass,
         com=com,
     )
 
 
-def _targets(hand: Any, joints: np.ndarray, squeeze: float) -> np.ndarray:
-    """Actuator targets past ``joints``, away from the open hand, by ``squeeze`` x the range."""
-    low, high = np.asarray(hand.joint_low, float), np.asarray(hand.joint_high, float)
-    away = np.sign(joints - np.asarray(hand.default_open, float))
-    return np.clip(joints + away * squeeze * (high - low), low, high)
+def _nearest_on_object(scene: HoldScene, data: Any, geom: int) -> tuple[float, np.ndarray]:
+    """(signed distance, ``(6,)`` segment hand point -> object point) of a geom to the object."""
+    import mujoco
+
+    best, segment = np.inf, np.zeros(6)
+    for piece in scene.object_geoms:
+        fromto = np.zeros(6)
+        dist = mujoco.mj_geomDistance(scene.model, data, geom, piece, _REACH_M, fromto)
+        if dist < best:
+            best, segment = dist, fromto
+    return best, segment
+
+
+def _squeeze_targets(scene: HoldScene, data: Any, joints: np.ndarray, depth: float) -> np.ndarray:
+    """Joint targets moving each contact geom ``depth`` past the object surface (damped LSQ)."""
+    import mujoco
+
+    rows, goals = [], []
+    jacp = np.zeros((3, scene.model.nv))
+    for geom in scene.contact_geoms:
+        dist, seg = _nearest_on_object(scene, data, geom)
+        if dist >= _REACH_M:  # nothing to press on within reach
+            continue
+        towards = seg[3:] - seg[:3]
+        if dist <= 1e-6 or np.linalg.norm(towards) < 1e-9:  # touching: push towards the com
+            towards = data.xipos[scene.object_body] - seg[:3]
+        towards /= max(np.linalg.norm(towards), 1e-12)
+        mujoco.mj_jac(scene.model, data, jacp, None, seg[:3], scene.model.geom_bodyid[geom])
+        rows.append(jacp[:, scene.joint_dof].copy())
+        goals.append((max(dist, 0.0) + depth) * towards)
+    if not rows:
+        return joints.copy()
+    jac, goal = np.concatenate(rows), np.concatenate(goals)
+    step = np.linalg.solve(jac.T @ jac + _DAMPING * np.eye(len(joints)), jac.T @ goal)
+    low, high = scene.model.jnt_range[scene.model.dof_jntid[scene.joint_dof]].T
+    return np.clip(joints + step, low, high)
 
 
 def _turn_deg(quat: np.ndarray) -> float:
@@ -227,23 +274,29 @@ def _turn_deg(quat: np.ndarray) -> float:
 
 
 def _run_direction(scene: HoldScene, data: Any, start: Any, force: np.ndarray, opts: HoldOptions):
-    """From state ``start``, push the object with ``force`` for ``hold_s``; (max shift, max turn)."""
+    """From state ``start``, push the object with ``force`` for ``hold_s``; (max shift, max turn)
+    relative to the object's pose in ``start``."""
     import mujoco
 
     mujoco.mj_setState(scene.model, data, start, mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_kinematics(scene.model, data)
+    com0 = data.xipos[scene.object_body].copy()
+    inverse = np.array(data.xquat[scene.object_body]) * [1, -1, -1, -1]
     data.xfrc_applied[scene.object_body, :3] = force
     steps = max(1, round(_CHECK_EVERY_S / opts.timestep))
     shift = turn = 0.0
+    relative = np.zeros(4)
     for _ in range(max(1, round(opts.hold_s / (steps * opts.timestep)))):
         mujoco.mj_step(scene.model, data, nstep=steps)
-        shift = max(shift, float(np.linalg.norm(data.xipos[scene.object_body] - scene.com)))
-        turn = max(turn, _turn_deg(data.xquat[scene.object_body]))
+        shift = max(shift, float(np.linalg.norm(data.xipos[scene.object_body] - com0)))
+        mujoco.mju_mulQuat(relative, data.xquat[scene.object_body], inverse)
+        turn = max(turn, _turn_deg(relative))
         if shift >= opts.max_shift_m and turn >= opts.max_turn_deg:
             break
     return shift, turn
 
 
-def _settle(scene: HoldScene, data: Any, hand: Any, pose: tuple, opts: HoldOptions) -> np.ndarray:
+def _settle(scene: HoldScene, data: Any, pose: tuple, opts: HoldOptions) -> np.ndarray:
     """Place object and hand for one grasp, squeeze for ``settle_s``; returns the state."""
     import mujoco
 
@@ -253,9 +306,10 @@ def _settle(scene: HoldScene, data: Any, hand: Any, pose: tuple, opts: HoldOptio
     data.mocap_pos[0] = wrist_pos
     data.mocap_quat[0] = wrist_quat / np.linalg.norm(wrist_quat)
     data.qpos[scene.joint_qpos] = joints
-    driven = scene.joint_ctrl >= 0
-    data.ctrl[scene.joint_ctrl[driven]] = _targets(hand, joints, opts.squeeze)[driven]
     mujoco.mj_forward(scene.model, data)
+    driven = scene.joint_ctrl >= 0
+    targets = _squeeze_targets(scene, data, joints, opts.squeeze)
+    data.ctrl[scene.joint_ctrl[driven]] = targets[driven]
     settle_steps = round(opts.settle_s / opts.timestep)
     if settle_steps:
         mujoco.mj_step(scene.model, data, nstep=settle_steps)
@@ -305,12 +359,14 @@ def hold_test(
     data = mujoco.MjData(scene.model)
     shift = np.zeros((len(pos), len(DIRECTIONS)))
     turn = np.zeros_like(shift)
+    settle = np.zeros(len(pos))
     weight = scene.mass * options.gravity
     for b in range(len(pos)):
-        start = _settle(scene, data, hand, (pos[b], quat[b], joints[b]), options)
+        start = _settle(scene, data, (pos[b], quat[b], joints[b]), options)
+        settle[b] = np.linalg.norm(data.xipos[scene.object_body] - scene.com)
         for k, direction in enumerate(DIRECTIONS):
             shift[b, k], turn[b, k] = _run_direction(
                 scene, data, start, weight * direction, options
             )
     holds = np.all((shift < options.max_shift_m) & (turn < options.max_turn_deg), axis=1)
-    return HoldResult(holds=holds, shift_m=shift, turn_deg=turn)
+    return HoldResult(holds=holds, shift_m=shift, turn_deg=turn, settle_shift_m=settle)
