@@ -207,6 +207,7 @@ def test_cli_hand_writes_grasps_best_first_and_a_picture(jaw, box, tmp_path, mon
         np.testing.assert_allclose(f["wrist_pos"][0], poses.wrist_pos[1])
         assert f["q"].tolist() == [0.1, 0.2]
         assert f["shift_m"].shape == (2, 6) and f["joints"].shape == (2, 2)
+        assert f["settle_shift_m"].shape == (2,)
         assert f["contact_names"].tolist() == ["left_pad", "right_pad"]
     assert (tmp_path / "g.png").stat().st_size > 10_000
 

@@ -6,8 +6,8 @@ writes ``grasps.npz`` (every grasp, best first: holds, then Q) with ``wrist_pos 
 ``wrist_quat (B, 4)`` (w, x, y, z; hand frame -> object frame), ``joints (B, J)``, ``joint_names``,
 ``contacts``/``normals (B, n, 3)`` (inward), ``contact_names``, ``q``, ``force_closure``,
 ``penetration_m``, ``distance_m``, and, unless ``--no-hold``, ``holds (B,)``, ``shift_m (B, 6)``,
-``turn_deg (B, 6)`` (weight along +x, -x, +y, -y, +z, -z); and ``grasps.png``, the best grasps
-drawn on the object. The ``synth`` command (``jaxgws/cli_synth.py``) hands over here when
+``turn_deg (B, 6)`` (weight along +x, -x, +y, -y, +z, -z), ``settle_shift_m (B,)``; and
+``grasps.png``, the best grasps drawn on the object. The ``synth`` command (``jaxgws/cli_synth.py``) hands over here when
 ``--hand`` is given; its contact-level options that mean nothing for a hand are refused.
 """
 
@@ -156,7 +156,10 @@ def _arrays(args, hand, mesh, res, held, order) -> dict:
     )
     if held is not None:
         arrays.update(
-            holds=held.holds[order], shift_m=held.shift_m[order], turn_deg=held.turn_deg[order]
+            holds=held.holds[order],
+            shift_m=held.shift_m[order],
+            turn_deg=held.turn_deg[order],
+            settle_shift_m=held.settle_shift_m[order],
         )
     return arrays
 
