@@ -1,5 +1,5 @@
 """The exact solver on certified sets of the grasps users score: antipodal, two-contact soft fingers
-(parallel jaw), L1, torque scale 1e-3 (``tests/data/make_sets.py``, README there)."""
+(parallel jaw), L1, torque scale 1e-3 and 10 (``tests/data/make_sets.py``, README there)."""
 
 import jax
 import numpy as np
@@ -13,7 +13,22 @@ SETS = [
     "006_mustard_bottle_n2_linf_ts1_soft",
     "035_power_drill_n4_l1_ts1_antipodal",
     "011_banana_n3_linf_ts0.001_antipodal",
+    "035_power_drill_n4_linf_ts10_antipodal",
 ]
+
+
+# Certified grasps scored in the same batch as a set (one program): three antipodal drill grasps
+# (seed 5 of the issue's pool) whose wide first descent steps once left Q 1.7-3.0% high.
+EXTRA = {"035_power_drill_n4_linf_ts1_antipodal": "antipodal_misses"}
+
+
+def _load(name: str) -> dict:
+    d = load_certified(name)
+    if name in EXTRA:
+        extra = load_certified(EXTRA[name])
+        for key in ("contacts", "normals", "q_lower", "q_upper"):
+            d[key] = np.concatenate([d[key], extra[key]])
+    return d
 
 
 def _kwargs(d: dict, dtype=np.float64) -> dict:
@@ -47,17 +62,9 @@ def _check_accuracy(q: np.ndarray, d: dict) -> None:
     assert np.all(nonfc == 0.0), "a grasp that is not force closure got Q > 0"
 
 
-KNOWN_MISS = pytest.mark.xfail(
-    strict=True, reason="one two-finger soft grasp 1.6e-3 above Q: the descent misses its basin"
-)
-
-
-@pytest.mark.parametrize(
-    "name",
-    [pytest.param(s, marks=KNOWN_MISS) if "soft" in s else s for s in SETS],
-)
+@pytest.mark.parametrize("name", SETS)
 def test_user_sets_float64(name):
-    d = load_certified(name)
+    d = _load(name)
     res = quality(*_all(d), **_kwargs(d))
     _check_accuracy(np.asarray(res.q), d)
     k = len(d["q_upper"])
@@ -67,7 +74,7 @@ def test_user_sets_float64(name):
 @pytest.mark.parametrize("name", SETS)
 def test_user_sets_float32_flags_match_float64(name):
     """float32 cannot resolve Q to 1e-6, but its force-closure flags are float64's."""
-    d = load_certified(name)
+    d = _load(name)
     res = quality(*_all(d, np.float32), **_kwargs(d, np.float32))
     assert np.asarray(res.q).dtype == np.float32
     k = len(d["q_upper"])
@@ -79,7 +86,7 @@ def test_user_sets_float32_flags_match_float64(name):
 )
 def test_user_sets_under_jit(name):
     """The traced program (one program, every polish) meets the same targets."""
-    d = load_certified(name)
+    d = _load(name)
     kw = _kwargs(d)
     c, n, com = _all(d)
     q = jax.jit(lambda c, n: quality(c, n, com, **kw).q)(c, n)
