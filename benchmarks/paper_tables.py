@@ -33,8 +33,9 @@ import trimesh
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxgws import cbf, reference  # noqa: E402
-from jaxgws.quality import ferrari_canny  # noqa: E402
+from jaxgws import reference  # noqa: E402
+from jaxgws.paper import cbf  # noqa: E402
+from jaxgws.solver.program import ferrari_canny  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 YCB = ROOT / "jaxgws" / "data" / "ycb"

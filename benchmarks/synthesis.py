@@ -34,10 +34,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxgws.mesh import load_mesh  # noqa: E402
-from jaxgws.quality import ferrari_canny  # noqa: E402
 from jaxgws.sampling import sample_grasps  # noqa: E402
+from jaxgws.solver.program import ferrari_canny  # noqa: E402
+from jaxgws.solver.xla_options import options_for  # noqa: E402
 from jaxgws.synthesis import optimize  # noqa: E402
-from jaxgws.xla_options import options_for  # noqa: E402
 
 OBJECTS = {"011_banana": 3, "035_power_drill": 4, "021_bleach_cleanser": 5}
 MU = 0.3

@@ -36,7 +36,7 @@ import torch  # noqa: E402
 
 import jaxgws  # noqa: E402
 import jaxgws.torch as gt  # noqa: E402
-from jaxgws.xla_options import cpu_options  # noqa: E402
+from jaxgws.solver.xla_options import cpu_options  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "benchmarks" / "results" / "torch_interop.md"

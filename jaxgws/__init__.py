@@ -22,18 +22,27 @@ import importlib
 from jaxgws.dataset import score_dataset
 from jaxgws.grasp import Grasp, make_grasp
 from jaxgws.mesh import ObjectMesh, bundled_objects, load_mesh
-from jaxgws.quality import QualityResult, SolverOptions, ferrari_canny, quality
-from jaxgws.resist import ResistResult, resist
+from jaxgws.paper.resist import ResistResult, resist
 from jaxgws.sampling import SampledGrasps, sample_grasps
-from jaxgws.support import support_value
+from jaxgws.solver.program import QualityResult, SolverOptions, ferrari_canny, quality
+from jaxgws.solver.support import support_value
 
-_LAZY = ("cbf", "conic", "plot", "reference", "sharding", "synthesis", "surrogate")
+# Submodules that load on first use (matplotlib, scipy's Qhull), by their short names.
+_LAZY = {
+    "cbf": "jaxgws.paper.cbf",
+    "conic": "jaxgws.paper.conic",
+    "plot": "jaxgws.plot",
+    "reference": "jaxgws.reference",
+    "sharding": "jaxgws.solver.sharding",
+    "surrogate": "jaxgws.synthesis.surrogate",
+    "synthesis": "jaxgws.synthesis",
+    "xla_options": "jaxgws.solver.xla_options",
+}
 
 
 def __getattr__(name: str):
-    # Heavy or optional submodules (matplotlib, scipy's Qhull) load on first use.
     if name in _LAZY:
-        return importlib.import_module(f"jaxgws.{name}")
+        return importlib.import_module(_LAZY[name])
     raise AttributeError(f"module 'jaxgws' has no attribute {name!r}")
 
 

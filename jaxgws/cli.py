@@ -229,7 +229,7 @@ class _StagedExact:
         self.contact_model, self.torsion = contact_model, torsion
 
     def compile(self, contacts, normals, com, mu, size: int | None = None) -> None:
-        from jaxgws.quality import compile_for
+        from jaxgws.solver.program import compile_for
 
         if self.contact_model != "hard":
             return  # compile_for knows hard fingers only: soft ones compile in the first chunk
@@ -246,7 +246,7 @@ class _StagedExact:
         )
 
     def __call__(self, contacts, normals, com, mu, size: int | None = None):
-        from jaxgws.quality import quality
+        from jaxgws.solver.program import quality
 
         r = quality(
             contacts,
@@ -274,7 +274,7 @@ def make_scorer(
     if method == "exact":
         return _StagedExact(norm, torque_scale, contact_model, torsion)
     if method == "cbf":
-        from jaxgws import cbf
+        from jaxgws.paper import cbf
 
         def score_cbf(c, n, com, mu, size=None):
             q = np.asarray(cbf.q_distance(c, n, com, mu=mu, torque_scale=torque_scale).q)
@@ -295,7 +295,9 @@ def make_scorer(
 def _import_scorer(
     method: str, norm: str, torque_scale: float, contact_model: str = "hard", torsion: float = 0.0
 ):
-    module = {"exact": "jaxgws.quality", "cbf": "jaxgws.cbf", "qhull": "jaxgws.reference"}[method]
+    module = {"exact": "jaxgws.solver", "cbf": "jaxgws.paper.cbf", "qhull": "jaxgws.reference"}[
+        method
+    ]
     try:
         return make_scorer(method, norm, torque_scale, contact_model, torsion)
     except ImportError as err:

@@ -33,7 +33,7 @@ from mpl_toolkits.mplot3d import Axes3D
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from jaxgws.grasp import NORMS, Grasp, check_option, make_grasp
-from jaxgws.support import support_forces, wrench
+from jaxgws.solver.support import support_forces, wrench
 
 ArrayLike = Any
 

@@ -28,9 +28,9 @@ import numpy as np
 import torch
 
 from jaxgws.grasp import CONTACT_MODELS, NORMS, check_option, make_grasp
-from jaxgws.quality import SolverOptions
-from jaxgws.quality import quality as jax_quality
-from jaxgws.xla_options import options_for
+from jaxgws.solver.program import SolverOptions
+from jaxgws.solver.program import quality as jax_quality
+from jaxgws.solver.xla_options import options_for
 
 if not hasattr(torch, "autograd"):
     # Running a script from inside jaxgws/ puts this file first on sys.path as "torch".

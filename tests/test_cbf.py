@@ -8,8 +8,8 @@ import pytest
 import scipy.optimize as so
 from conftest import load_certified
 
-from jaxgws import cbf
 from jaxgws.grasp import tangent_frame
+from jaxgws.paper import cbf
 
 MU, EPS = 0.3, 1e-3
 

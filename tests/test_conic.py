@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgws import conic
+from jaxgws.paper import conic
 
 # ------------------------------------------------------------------------------------------------
 # Projections.

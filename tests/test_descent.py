@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgws.descent import (
+from jaxgws.solver.descent import (
     _logsumexp0,
     _softplus_sigmoid,
     _trials,
@@ -15,7 +15,7 @@ from jaxgws.descent import (
     softplus,
     spd_solve,
 )
-from jaxgws.support import combine, matrix_values
+from jaxgws.solver.support import combine, matrix_values
 
 
 @pytest.mark.parametrize("norm", ["linf", "l1"])
@@ -127,10 +127,10 @@ def test_descent_pieces_compose_into_the_whole_run():
     """The staged solve runs the descent in pieces; they must give the whole run's direction."""
     from conftest import load_certified
 
-    from jaxgws.descent import DescentOptions, descend, descend_steps
     from jaxgws.grasp import make_grasp
-    from jaxgws.quality import _precondition
-    from jaxgws.support import contact_matrices, lever_arms
+    from jaxgws.solver.descent import DescentOptions, descend, descend_steps
+    from jaxgws.solver.program import _precondition
+    from jaxgws.solver.support import contact_matrices, lever_arms
 
     d = load_certified("035_power_drill_n4_linf_ts1")
     grasp = make_grasp(d["contacts"][:6], d["normals"][:6], d["com"], mu=0.3).flatten()

@@ -170,7 +170,7 @@ def test_plot_wrench_space_without_q_fixed_extent(grasp):
 
 def test_projected_support_points_match_support_function(grasp):
     from jaxgws.grasp import make_grasp
-    from jaxgws.support import support_value
+    from jaxgws.solver.support import support_value
 
     contacts, normals, com, _ = grasp
     g = make_grasp(contacts, normals, com, mu=0.3, torque_scale=2.0)

@@ -9,9 +9,9 @@ import pytest
 from conftest import load_certified
 
 from jaxgws.grasp import make_grasp
-from jaxgws.polish import _jacobian, _newton, _residual, _spd_solve, _states, is_kkt_point
-from jaxgws.quality import SolverOptions, _solve_flat
-from jaxgws.support import combine, contact_matrices, matrix_values
+from jaxgws.solver.polish import _jacobian, _newton, _residual, _spd_solve, _states, is_kkt_point
+from jaxgws.solver.program import SolverOptions, _solve_flat
+from jaxgws.solver.support import combine, contact_matrices, matrix_values
 
 CASES = [
     ("035_power_drill_n4_linf_ts1", "linf", False),

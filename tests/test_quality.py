@@ -14,7 +14,8 @@ from conftest import load_certified
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxgws.quality import (
+from jaxgws.reference import certified_q
+from jaxgws.solver.program import (
     SolverOptions,
     _compact,
     _engine,
@@ -25,9 +26,8 @@ from jaxgws.quality import (
     quality,
     solve_direction,
 )
-from jaxgws.reference import certified_q
-from jaxgws.support import support_value
-from jaxgws.xla_options import cpu_options
+from jaxgws.solver.support import support_value
+from jaxgws.solver.xla_options import cpu_options
 
 SETS = [
     "011_banana_n3_linf_ts1",

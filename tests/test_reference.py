@@ -22,7 +22,7 @@ from jaxgws.reference import (
     certified_solve,
     qhull_q,
 )
-from jaxgws.support import contact_values, support_value
+from jaxgws.solver.support import contact_values, support_value
 
 SETS = [
     "011_banana_n3_linf_ts1",

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from conftest import load_certified
 
-from jaxgws import conic
-from jaxgws.resist import resist
+from jaxgws.paper import conic
+from jaxgws.paper.resist import resist
 
 MU = 0.5
 

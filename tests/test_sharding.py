@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from jaxgws.grasp import make_grasp
-from jaxgws.sharding import pad_rows, padded_size, shard_batch, sharded
-from jaxgws.support import support_value
+from jaxgws.solver.sharding import pad_rows, padded_size, shard_batch, sharded
+from jaxgws.solver.support import support_value
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -70,10 +70,10 @@ _TWO_DEVICES = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.mesh import load_mesh
-    from jaxgws.quality import SolverOptions, _engine, compile_for, quality
+    from jaxgws.solver.program import SolverOptions, _engine, compile_for, quality
     from jaxgws.sampling import sample_grasps
-    from jaxgws.sharding import _shard_map, sharded
-    from jaxgws.xla_options import cpu_options
+    from jaxgws.solver.sharding import _shard_map, sharded
+    from jaxgws.solver.xla_options import cpu_options
     from test_sharding import _batch, _support_fn
 
     # Closed-form kernel: bit for bit the same on two devices as on one.

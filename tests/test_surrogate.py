@@ -9,8 +9,8 @@ from scipy.optimize import nnls
 
 from jaxgws.grasp import make_grasp
 from jaxgws.reference import certified_q, certified_solve
-from jaxgws.support import contact_values, support_value
-from jaxgws.surrogate import (
+from jaxgws.solver.support import contact_values, support_value
+from jaxgws.synthesis.surrogate import (
     _signed_kernel,
     random_starts,
     signed_quality,

@@ -105,7 +105,7 @@ def test_box_with_face_normals_region_and_min_distance():
 
 
 def test_no_recompile_for_new_seed_lr_or_mesh_of_same_size(sphere, sphere_run):
-    from jaxgws.synthesis import _chunk_program
+    from jaxgws.synthesis.loop import _chunk_program
 
     program = _chunk_program(jax.default_backend())
     before = program._cache_size()
@@ -155,8 +155,8 @@ def test_restart_clones_the_best_grasps(sphere):
     import jax.numpy as jnp
     import optax
 
-    from jaxgws import synthesis as syn
-    from jaxgws.surrogate import init_track, random_starts
+    from jaxgws.synthesis import loop as syn
+    from jaxgws.synthesis.surrogate import init_track, random_starts
 
     surf = syn._surface_cache(sphere)
     start = optimize(sphere, 3, batch=BATCH, steps=1, seed=4, exact=False, **LIGHT)
@@ -201,7 +201,7 @@ def test_restarts_leave_the_run_alone_until_the_restart(sphere):
 
 def test_soft_fingers_are_optimised(sphere, sphere_run):
     """The loop climbs the soft surrogate: it tracks the certified soft Q, above the hard Q."""
-    from jaxgws.quality import ferrari_canny
+    from jaxgws.solver.program import ferrari_canny
 
     gamma = 0.02
     kw = dict(batch=BATCH, steps=STEPS, seed=0, contact_model="soft", torsion=gamma, exact=False)

@@ -4,12 +4,12 @@ import jax
 import numpy as np
 from conftest import load_certified
 
-from jaxgws.descent import descend_steps, exact_value
 from jaxgws.grasp import make_grasp
-from jaxgws.polish import polish_certified
-from jaxgws.quality import SolverOptions, _precondition, _seed_chunk, pick_candidates
-from jaxgws.support import contact_matrices, lever_arms
-from jaxgws.xla_options import _CPU_OPTIONS, _accepted, cpu_options, options_for
+from jaxgws.solver.descent import descend_steps, exact_value
+from jaxgws.solver.polish import polish_certified
+from jaxgws.solver.program import SolverOptions, _precondition, _seed_chunk, pick_candidates
+from jaxgws.solver.support import contact_matrices, lever_arms
+from jaxgws.solver.xla_options import _CPU_OPTIONS, _accepted, cpu_options, options_for
 
 
 def test_unknown_options_are_dropped():

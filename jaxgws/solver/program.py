@@ -34,12 +34,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgws import starts
-from jaxgws.descent import DescentOptions, descend, descend_steps, exact_value
 from jaxgws.grasp import CONTACT_MODELS, NORMS, ArrayLike, Grasp, check_option, make_grasp
-from jaxgws.polish import multipliers, polish, polish_certified
-from jaxgws.support import combine, contact_matrices, lever_arms, matrix_values, safe_norm
-from jaxgws.xla_options import options_for
+from jaxgws.solver import seeds as starts
+from jaxgws.solver.descent import DescentOptions, descend, descend_steps, exact_value
+from jaxgws.solver.polish import multipliers, polish, polish_certified
+from jaxgws.solver.support import combine, contact_matrices, lever_arms, matrix_values, safe_norm
+from jaxgws.solver.xla_options import options_for
 
 METHODS = ("exact", "cbf", "qhull")
 
@@ -568,7 +568,7 @@ def _on_devices(grasp: Grasp, valid: jax.Array, norm: str, soft: bool, options, 
     static = (norm, soft, options)
     if len(devices) == 1:
         return _solve_rows(grasp, valid, *static)
-    from jaxgws.sharding import _shard_map, batch_mesh
+    from jaxgws.solver.sharding import _shard_map, batch_mesh
 
     def local(valid, *leaves):
         return _solve_rows(Grasp(*leaves), valid, *static)
@@ -607,7 +607,7 @@ def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, d
     if held is not None:
         u = u[held]
     if len(devices) > 1:  # the value and its gradient along the batch too, not on every device
-        from jaxgws.sharding import AXIS, batch_mesh
+        from jaxgws.solver.sharding import AXIS, batch_mesh
 
         rows = jax.sharding.NamedSharding(batch_mesh(devices), jax.sharding.PartitionSpec(AXIS))
         grasp, u = jax.lax.with_sharding_constraint((grasp, u), rows)
@@ -641,7 +641,7 @@ class _Engine:
         if len(devices) == 1:
             self.sharding = jax.sharding.SingleDeviceSharding(devices[0])
         else:
-            from jaxgws.sharding import AXIS, batch_mesh
+            from jaxgws.solver.sharding import AXIS, batch_mesh
 
             spec = jax.sharding.PartitionSpec(AXIS)
             self.sharding = jax.sharding.NamedSharding(batch_mesh(devices), spec)
@@ -846,7 +846,7 @@ def _baseline(grasp: Grasp, norm: str, soft: bool, method: str) -> jax.Array:
     if soft:
         raise ValueError(f"method={method!r} supports contact_model='hard' only")
     if method == "cbf":
-        from jaxgws.cbf import q_distance
+        from jaxgws.paper.cbf import q_distance
 
         if norm != "linf":
             raise ValueError(

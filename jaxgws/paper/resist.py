@@ -34,8 +34,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxgws import conic
 from jaxgws.grasp import ArrayLike, Grasp, contact_frames, make_grasp, skew
+from jaxgws.paper import conic
 
 
 class ResistResult(NamedTuple):

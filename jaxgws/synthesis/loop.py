@@ -37,9 +37,10 @@ import numpy as np
 import optax
 
 from jaxgws.grasp import CONTACT_MODELS, NORMS, Grasp, check_option
-from jaxgws.quality import SolverOptions, ferrari_canny, solve_direction
+from jaxgws.solver.program import SolverOptions, ferrari_canny, solve_direction
+from jaxgws.solver.xla_options import options_for
 from jaxgws.surface import SurfaceArrays, face_normal, interpolated_normal, project, surface_arrays
-from jaxgws.surrogate import (
+from jaxgws.synthesis.surrogate import (
     TrackState,
     descend,
     envelope_value,
@@ -51,7 +52,6 @@ from jaxgws.surrogate import (
     torque_weight,
     track,
 )
-from jaxgws.xla_options import options_for
 
 NORMAL_MODES = ("smooth", "face")
 

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgws.support import combine, matrix_values, safe_norm
+from jaxgws.solver.support import combine, matrix_values, safe_norm
 
 _FLAT = 1e-9  # line-search trials within this relative margin above the value count as level
 _STEPS = 2.0 ** -np.arange(8)  # NumPy: importing jaxgws must not start a JAX backend

@@ -26,7 +26,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxgws.support import combine, matrix_values, safe_norm
+from jaxgws.solver.support import combine, matrix_values, safe_norm
 
 _DAMPING = (1.0, 0.5, 0.25, 0.1, 0.03)
 

@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxgws.grasp import NORMS, ArrayLike, Grasp, check_option, make_grasp
-from jaxgws.support import combine, contact_values
+from jaxgws.solver.support import combine, contact_values
 
 
 class SignedQuality(NamedTuple):
