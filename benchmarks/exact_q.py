@@ -59,10 +59,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxgws  # noqa: E402
-from jaxgws import reference  # noqa: E402
+from jaxgws import ferrari_canny, reference  # noqa: E402
 from jaxgws.mesh import load_mesh  # noqa: E402
 from jaxgws.sampling import sample_grasps  # noqa: E402
-from jaxgws.solver.program import ferrari_canny  # noqa: E402
 from jaxgws.solver.xla_options import options_for  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

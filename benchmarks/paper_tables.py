@@ -33,9 +33,8 @@ import trimesh
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxgws import reference  # noqa: E402
+from jaxgws import ferrari_canny, reference  # noqa: E402
 from jaxgws.paper import cbf  # noqa: E402
-from jaxgws.solver.program import ferrari_canny  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 YCB = ROOT / "jaxgws" / "data" / "ycb"

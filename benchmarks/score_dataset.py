@@ -97,7 +97,7 @@ def main() -> int:
     from jaxgws.grasp_files import write_grasps
     from jaxgws.mesh import bundled_objects, load_mesh
     from jaxgws.sampling import sample_grasps
-    from jaxgws.solver.program import compile_for, quality
+    from jaxgws.solver import compile_for, quality
 
     work = pathlib.Path(tempfile.mkdtemp(prefix="jaxgws_dataset_"))
     cache = str(work / "xla")

@@ -33,9 +33,9 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxgws import ferrari_canny  # noqa: E402
 from jaxgws.mesh import load_mesh  # noqa: E402
 from jaxgws.sampling import sample_grasps  # noqa: E402
-from jaxgws.solver.program import ferrari_canny  # noqa: E402
 from jaxgws.solver.xla_options import options_for  # noqa: E402
 from jaxgws.synthesis import optimize  # noqa: E402
 

@@ -24,7 +24,7 @@ from jaxgws.grasp import Grasp, make_grasp
 from jaxgws.mesh import ObjectMesh, bundled_objects, load_mesh
 from jaxgws.paper.resist import ResistResult, resist
 from jaxgws.sampling import SampledGrasps, sample_grasps
-from jaxgws.solver.program import QualityResult, SolverOptions, ferrari_canny, quality
+from jaxgws.solver import QualityResult, SolverOptions, ferrari_canny, quality
 from jaxgws.solver.support import support_value
 
 # Submodules that load on first use (matplotlib, scipy's Qhull), by their short names.

@@ -229,7 +229,7 @@ class _StagedExact:
         self.contact_model, self.torsion = contact_model, torsion
 
     def compile(self, contacts, normals, com, mu, size: int | None = None) -> None:
-        from jaxgws.solver.program import compile_for
+        from jaxgws.solver import compile_for
 
         if self.contact_model != "hard":
             return  # compile_for knows hard fingers only: soft ones compile in the first chunk
@@ -246,7 +246,7 @@ class _StagedExact:
         )
 
     def __call__(self, contacts, normals, com, mu, size: int | None = None):
-        from jaxgws.solver.program import quality
+        from jaxgws.solver import quality
 
         r = quality(
             contacts,

@@ -252,7 +252,7 @@ def score_block(
     """
     import pyarrow as pa
 
-    from jaxgws.solver.program import quality
+    from jaxgws.solver import quality
 
     t = time.perf_counter()
     try:

@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from jaxgws.grasp import CONTACT_MODELS, NORMS, check_option, make_grasp
-from jaxgws.solver.program import SolverOptions
-from jaxgws.solver.program import quality as jax_quality
+from jaxgws.solver import SolverOptions
+from jaxgws.solver import quality as jax_quality
 from jaxgws.solver.xla_options import options_for
 
 if not hasattr(torch, "autograd"):

@@ -56,7 +56,7 @@ def grasps(banana):
 
 @pytest.fixture(scope="module")
 def expected(banana, grasps):
-    from jaxgws.solver.program import quality
+    from jaxgws.solver import quality
 
     r = quality(grasps.contacts, grasps.normals, banana.com, mu=MU)
     return np.asarray(r.q), np.asarray(r.force_closure)
@@ -350,7 +350,7 @@ def test_damaged_chunks_are_recomputed(tmp_path, banana, grasps, expected):
 
 def test_score_soft_fingers(tmp_path, banana, grasps, monkeypatch):
     """--contact-model/--torsion reach the solver and the output (the soft solver: test_quality)."""
-    solver = importlib.import_module("jaxgws.solver.program")
+    solver = importlib.import_module("jaxgws.solver")
     seen = {}
 
     def recording(contacts, normals, com, **kwargs):

@@ -129,7 +129,7 @@ def test_descent_pieces_compose_into_the_whole_run():
 
     from jaxgws.grasp import make_grasp
     from jaxgws.solver.descent import DescentOptions, descend, descend_steps
-    from jaxgws.solver.program import _precondition
+    from jaxgws.solver.per_grasp import _precondition
     from jaxgws.solver.support import contact_matrices, lever_arms
 
     d = load_certified("035_power_drill_n4_linf_ts1")

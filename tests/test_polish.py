@@ -9,8 +9,9 @@ import pytest
 from conftest import load_certified
 
 from jaxgws.grasp import make_grasp
+from jaxgws.solver.options import SolverOptions
 from jaxgws.solver.polish import _jacobian, _newton, _residual, _spd_solve, _states, is_kkt_point
-from jaxgws.solver.program import SolverOptions, _solve_flat
+from jaxgws.solver.program import _solve_flat
 from jaxgws.solver.support import combine, contact_matrices, matrix_values
 
 CASES = [

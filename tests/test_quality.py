@@ -15,17 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxgws.reference import certified_q
-from jaxgws.solver.program import (
-    SolverOptions,
-    _compact,
-    _engine,
-    _over_open,
-    compile_for,
-    ferrari_canny,
-    merge_starts,
-    quality,
-    solve_direction,
-)
+from jaxgws.solver import SolverOptions, compile_for, ferrari_canny, quality, solve_direction
+from jaxgws.solver.program import _engine, merge_starts
+from jaxgws.solver.rows import _compact, _over_open
 from jaxgws.solver.support import support_value
 from jaxgws.solver.xla_options import cpu_options
 

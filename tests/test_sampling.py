@@ -128,7 +128,7 @@ def test_bad_options(banana):
 
 def test_antipodal_finds_force_closure_far_more_often(banana):
     """Force-closure rate (exact ferrari_canny > 0) on the banana, 3 contacts, mu = 0.3."""
-    from jaxgws.solver.program import ferrari_canny
+    from jaxgws import ferrari_canny
 
     rates = {}
     for method in ("uniform", "antipodal"):

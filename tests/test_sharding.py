@@ -70,7 +70,8 @@ _TWO_DEVICES = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.mesh import load_mesh
-    from jaxgws.solver.program import SolverOptions, _engine, compile_for, quality
+    from jaxgws.solver import SolverOptions, compile_for, quality
+    from jaxgws.solver.program import _engine
     from jaxgws.sampling import sample_grasps
     from jaxgws.solver.sharding import _shard_map, sharded
     from jaxgws.solver.xla_options import cpu_options

@@ -201,7 +201,7 @@ def test_restarts_leave_the_run_alone_until_the_restart(sphere):
 
 def test_soft_fingers_are_optimised(sphere, sphere_run):
     """The loop climbs the soft surrogate: it tracks the certified soft Q, above the hard Q."""
-    from jaxgws.solver.program import ferrari_canny
+    from jaxgws import ferrari_canny
 
     gamma = 0.02
     kw = dict(batch=BATCH, steps=STEPS, seed=0, contact_model="soft", torsion=gamma, exact=False)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import load_certified
 
-from jaxgws.solver.program import quality
+from jaxgws import quality
 
 SETS = [
     "035_power_drill_n4_linf_ts1_antipodal",

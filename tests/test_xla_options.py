@@ -5,9 +5,11 @@ import numpy as np
 from conftest import load_certified
 
 from jaxgws.grasp import make_grasp
+from jaxgws.solver import SolverOptions
 from jaxgws.solver.descent import descend_steps, exact_value
+from jaxgws.solver.per_grasp import _precondition, pick_candidates
 from jaxgws.solver.polish import polish_certified
-from jaxgws.solver.program import SolverOptions, _precondition, _seed_chunk, pick_candidates
+from jaxgws.solver.program import _seed_chunk
 from jaxgws.solver.support import contact_matrices, lever_arms
 from jaxgws.solver.xla_options import _CPU_OPTIONS, _accepted, cpu_options, options_for
 

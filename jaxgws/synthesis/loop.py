@@ -37,7 +37,7 @@ import numpy as np
 import optax
 
 from jaxgws.grasp import CONTACT_MODELS, NORMS, Grasp, check_option
-from jaxgws.solver.program import SolverOptions, ferrari_canny, solve_direction
+from jaxgws.solver import SolverOptions, ferrari_canny, solve_direction
 from jaxgws.solver.xla_options import options_for
 from jaxgws.surface import SurfaceArrays, face_normal, interpolated_normal, project, surface_arrays
 from jaxgws.synthesis.surrogate import (

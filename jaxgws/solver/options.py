@@ -1,0 +1,59 @@
+"""Options and result of the exact solver."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+
+from jaxgws.solver.descent import DescentOptions
+
+
+class SolverOptions(NamedTuple):
+    """Static options of the exact solver (hashable: changing them recompiles).
+
+    Attributes:
+      random_directions: random seeds scored per grasp.
+      screw_axes: axes per contact for the contact-screw seeds.
+      screw_starts: seeds kept per contact from its best screws.
+      random_starts: seeds kept from the best random directions.
+      descent_starts: descents run from the best seeds (all pair screws are seeds too).
+      descent: options of the smoothed Newton descent.
+      merge_at: descent steps after which the solver merges starts: a start that lies within
+        ``merge_distance`` (in preconditioned unit coordinates) of a better-seeded start of its
+        grasp is dropped, since from there on the two follow the same path.
+      merge_distance: see ``merge_at``.
+      polish_candidates: best descent results that are polished.
+      polish_thresholds: state-detection tolerances tried for each polished candidate.
+      polish_iterations: damped Newton steps of each polish.
+      force_closure_tol: Q at or below this (in units of unit normal force) is reported as 0; so is
+        Q within the dtype's rounding of the support function's terms (:func:`rounding_level`).
+    """
+
+    random_directions: int = 256
+    screw_axes: int = 256
+    screw_starts: int = 2
+    random_starts: int = 2
+    descent_starts: int = 12
+    descent: DescentOptions = DescentOptions()
+    merge_at: tuple[int, ...] = (10, 15, 20, 25)
+    merge_distance: float = 1e-4
+    polish_candidates: int = 3
+    polish_thresholds: tuple[float, ...] = (0.3, 0.1, 0.03, 0.003)
+    polish_iterations: int = 6
+    force_closure_tol: float = 1e-12
+
+
+class QualityResult(NamedTuple):
+    """Ferrari–Canny quality of a batch of grasps with batch shape ``B``.
+
+    Attributes:
+      q: ``B`` quality Q (0 when not force closure).
+      direction: ``B + (6,)`` unit direction ``u*`` with ``h(u*) = Q``: the normal of the wrench-space
+        facet nearest to the origin (all zeros for methods that do not provide one).
+      force_closure: ``B`` whether the grasp is force closure (``Q > 0``).
+    """
+
+    q: jax.Array
+    direction: jax.Array
+    force_closure: jax.Array
