@@ -17,9 +17,6 @@ import numpy as np
 
 ArrayLike = Any
 
-NORMS = ("linf", "l1")
-CONTACT_MODELS = ("hard", "soft")
-
 
 class Grasp(NamedTuple):
     """A batch of grasps with batch shape ``B = (...)`` and ``n`` contacts each.

@@ -32,7 +32,8 @@ from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d import Axes3D
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-from jaxgws.grasp import NORMS, Grasp, check_option, make_grasp
+from jaxgws.grasp import Grasp, check_option, make_grasp
+from jaxgws.solver.norms import NORMS
 from jaxgws.solver.support import support_forces, wrench
 
 ArrayLike = Any

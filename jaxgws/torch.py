@@ -8,7 +8,7 @@ Install with ``pip install 'jaxgws[torch]'``; ``import jaxgws`` alone never impo
 
 Tensors cross to JAX and back by DLPack, without copies where the memory layout allows (CPU
 tensors; CUDA tensors when JAX has the GPU too). Without gradients the call is
-:func:`jaxgws.quality.quality` itself. When an input requires a gradient, one compiled JAX
+:func:`jaxgws.quality` itself. When an input requires a gradient, one compiled JAX
 program solves the batch and keeps the VJP of Q (the envelope-theorem gradient of the JAX API,
 which needs no differentiation through the solver's iterations); ``backward`` runs that VJP.
 Inputs are validated by the JAX API's own functions, so the errors are the same.
@@ -24,12 +24,12 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import torch
 
-from jaxgws.grasp import CONTACT_MODELS, NORMS, check_option, make_grasp
+from jaxgws.grasp import make_grasp
 from jaxgws.solver import SolverOptions
 from jaxgws.solver import quality as jax_quality
+from jaxgws.solver.norms import as_contact_model, as_norm
 from jaxgws.solver.xla_options import options_for
 
 if not hasattr(torch, "autograd"):
@@ -130,12 +130,9 @@ def _on_device(x: Any, device: jax.Device) -> jax.Array:
 
 def _validate(arrays: tuple, norm: str, contact_model: str) -> None:
     """The JAX API's checks on concrete inputs, before they are traced (where they cannot run)."""
-    check_option("norm", norm, NORMS)
-    check_option("contact_model", contact_model, CONTACT_MODELS)
+    as_norm(norm)
     contacts, normals, com, mu, torque_scale, torsion = arrays
-    if contact_model == "hard" and np.any(np.asarray(torsion) != 0):
-        # The same rule and words as jaxgws.quality.quality, which skips it for traced torsion.
-        raise ValueError("torsion is used by contact_model='soft' only; set contact_model='soft'")
+    as_contact_model(contact_model).check_torsion(torsion)
     make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
 
 
@@ -211,7 +208,7 @@ def quality(
     options: SolverOptions | None = None,
 ) -> QualityResult:
     """Ferrari–Canny quality of torch tensors, for any batch shape ``B``; see
-    :func:`jaxgws.quality.quality` for the arguments (``method="exact"``).
+    :func:`jaxgws.quality` for the arguments.
 
     Args:
       contacts: ``B + (n, 3)`` contact points (m), ``n >= 2``.

@@ -5,20 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgws.solver.descent import (
-    _logsumexp0,
-    _softplus_sigmoid,
-    _trials,
-    exp_nonpositive,
-    smoothed_derivatives,
-    smoothed_value,
-    softplus,
-    spd_solve,
-)
-from jaxgws.solver.support import combine, matrix_values
+from jaxgws.solver.descent import _trials, smoothed_derivatives, smoothed_value
+from jaxgws.solver.norms import L1, LINF
+from jaxgws.solver.numerics import exp_nonpositive, logsumexp0, softplus, softplus_sigmoid
+from jaxgws.solver.numerics import ldl_solve as spd_solve
+from jaxgws.solver.support import matrix_values
 
 
-@pytest.mark.parametrize("norm", ["linf", "l1"])
+@pytest.mark.parametrize("norm", [LINF, L1()])
 @pytest.mark.parametrize("width", [1e-3, 0.1, 1.0])
 def test_smoothed_derivatives_match_autodiff(norm, width):
     rng = np.random.default_rng(0)
@@ -36,7 +30,7 @@ def test_smoothed_derivatives_match_autodiff(norm, width):
     np.testing.assert_allclose(hess, auto, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(auto))))
 
 
-@pytest.mark.parametrize("norm", ["linf", "l1"])
+@pytest.mark.parametrize("norm", [LINF, L1()])
 def test_line_search_trials_match_direct_evaluation(norm):
     """The trials' values from the pieces at s y and s d against evaluating each trial directly."""
     rng = np.random.default_rng(2)
@@ -97,11 +91,11 @@ def test_exp_nonpositive_matches_numpy_to_rounding():
 
 def test_softplus_sigmoid_and_logsumexp_helpers():
     x = np.concatenate([np.linspace(-60, 60, 20_001), [0.0, -700.0, 700.0]])
-    terms, weight = _softplus_sigmoid(jnp.asarray(x))
+    terms, weight = softplus_sigmoid(jnp.asarray(x))
     np.testing.assert_array_equal(terms, softplus(jnp.asarray(x)))
     np.testing.assert_allclose(weight, 1.0 / (1.0 + np.exp(-x)), rtol=2e-15, atol=1e-300)
     z = np.random.default_rng(4).normal(size=(200, 5)) * 30.0
-    value, weights = _logsumexp0(jnp.asarray(z))
+    value, weights = logsumexp0(jnp.asarray(z))
     padded = np.concatenate([z, np.zeros((200, 1))], axis=1)
     top = padded.max(axis=1, keepdims=True)
     expected = top[:, 0] + np.log(np.sum(np.exp(padded - top), axis=1))
@@ -109,7 +103,7 @@ def test_softplus_sigmoid_and_logsumexp_helpers():
     np.testing.assert_allclose(weights, np.exp(z - expected[:, None]), rtol=1e-13, atol=1e-300)
 
 
-@pytest.mark.parametrize("norm", ["linf", "l1"])
+@pytest.mark.parametrize("norm", [LINF, L1()])
 def test_smoothed_value_is_a_tight_upper_bound(norm):
     """h <= h_delta <= h + 2 (n + 1) delta: the descent minimises an upper bound closing on h."""
     rng = np.random.default_rng(3)
@@ -117,7 +111,7 @@ def test_smoothed_value_is_a_tight_upper_bound(norm):
     B = jnp.asarray(rng.normal(size=(4, 2, 6)))
     for width in (1e-4, 1e-2, 1.0):
         u = jnp.asarray(rng.normal(size=(200, 6)))
-        exact = jax.vmap(lambda v: combine(matrix_values(v, c, B), norm))(u)
+        exact = jax.vmap(lambda v: norm.combine(matrix_values(v, c, B)))(u)
         smooth = jax.vmap(lambda v, w=width: smoothed_value(v, c, B, w, norm))(u)
         assert np.all(np.asarray(smooth) >= np.asarray(exact))
         assert np.all(np.asarray(smooth - exact) <= 2 * (4 + 1) * width)
@@ -129,7 +123,7 @@ def test_descent_pieces_compose_into_the_whole_run():
 
     from jaxgws.grasp import make_grasp
     from jaxgws.solver.descent import DescentOptions, descend, descend_steps
-    from jaxgws.solver.per_grasp import _precondition
+    from jaxgws.solver.numerics import torque_preconditioner as _precondition
     from jaxgws.solver.support import contact_matrices, lever_arms
 
     d = load_certified("035_power_drill_n4_linf_ts1")
@@ -144,9 +138,9 @@ def test_descent_pieces_compose_into_the_whole_run():
         y, level = y0, 0.0
         for start, steps in pieces:
             y, level = descend_steps(
-                y, level, c, B, scale, "linf", options, jnp.int32(start), jnp.int32(steps)
+                y, level, c, B, scale, LINF, options, jnp.int32(start), jnp.int32(steps)
             )
-        return y, descend(y0, c, B, scale, "linf", options)
+        return y, descend(y0, c, B, scale, LINF, options)
 
     # The last piece runs past the schedule's end: those steps must leave y as it is.
     split, whole = jax.jit(jax.vmap(lambda g: run(g, [(0, 10), (10, 5), (15, 30)])))(grasp)

@@ -9,10 +9,12 @@ import pytest
 from conftest import load_certified
 
 from jaxgws.grasp import make_grasp
+from jaxgws.solver.norms import HARD, SOFT, as_norm
+from jaxgws.solver.numerics import elimination_solve as _spd_solve
 from jaxgws.solver.options import SolverOptions
-from jaxgws.solver.polish import _jacobian, _newton, _residual, _spd_solve, _states, is_kkt_point
+from jaxgws.solver.polish import _jacobian, _newton, _residual, _states, is_kkt_point
 from jaxgws.solver.program import _solve_flat
-from jaxgws.solver.support import combine, contact_matrices, matrix_values
+from jaxgws.solver.support import contact_matrices, matrix_values
 
 CASES = [
     ("035_power_drill_n4_linf_ts1", "linf", False),
@@ -41,7 +43,13 @@ def _case(name: str, norm: str, soft: bool):
 
 def _directions(grasp, norm: str, soft: bool) -> np.ndarray:
     return np.asarray(
-        _solve_flat(grasp, norm, soft, SolverOptions(), tuple(jax.local_devices()))[1]
+        _solve_flat(
+            grasp,
+            as_norm(norm),
+            SOFT if soft else HARD,
+            SolverOptions(),
+            tuple(jax.local_devices()),
+        )[1]
     )
 
 
@@ -50,9 +58,10 @@ def test_jacobian_matches_autodiff(name, norm, soft):
     """The closed form against forward-mode autodiff of the residual, at points off the solution
     (non-zero multipliers), with states read at three tolerances so that all five occur."""
     grasp, u = _case(name, norm, soft)
+    norm = as_norm(norm)
 
     def one(g, u, threshold):
-        c, B = contact_matrices(g, soft=soft)
+        c, B = contact_matrices(g, SOFT if soft else HARD)
         states = _states(u, c, B, threshold, norm)
         n, m, _ = B.shape
         z = jnp.concatenate([u, jnp.array([0.3]), 0.1 * jnp.sin(jnp.arange(n * (m + 1)) + 1.0)])
@@ -68,7 +77,7 @@ def test_jacobian_matches_autodiff(name, norm, soft):
         assert float(jnp.max(error)) < 1e-13
         seen = seen + np.asarray(counts).sum(axis=0)
     # disk, hinge, inactive (and apex for L-inf) all met: the comparison covers every branch.
-    assert np.all(seen[:3] > 0) and (norm == "l1" or seen[3] > 0)
+    assert np.all(seen[:3] > 0) and (norm.name == "l1" or seen[3] > 0)
 
 
 @pytest.mark.parametrize(("name", "norm", "soft"), CASES)
@@ -76,19 +85,20 @@ def test_kkt_test_accepts_minimisers_and_rejects_others(name, norm, soft):
     """Polished from the minimiser, most points pass. Solved systems for wrong states (too wide a
     tolerance, a shifted start) must pass only with multipliers in range and Q equal to h(u)."""
     grasp, u = _case(name, norm, soft)
+    norm = as_norm(norm)
 
     def one(g, u, threshold, shift):
-        c, B = contact_matrices(g, soft=soft)
+        c, B = contact_matrices(g, SOFT if soft else HARD)
         z, states = _newton(
             u + shift * jnp.sin(3.0 * jnp.arange(6.0) + 1.0), c, B, norm, threshold, 6, False
         )
         disk, hinge, _, apex = states
         weight = z[7:].reshape(B.shape[0], -1)[:, 0]
-        bounded = hinge | apex | (disk & (norm == "l1"))
+        bounded = hinge | apex | (disk & (norm.name == "l1"))
         inside = ~jnp.any(bounded & (weight < -1e-6))
-        if norm == "linf":
+        if norm.name == "linf":
             inside &= ~jnp.any((hinge | apex) & (weight > 1 + 1e-6))
-        h = combine(matrix_values(z[:6] / jnp.linalg.norm(z[:6]), c, B), norm)
+        h = norm.combine(matrix_values(z[:6] / jnp.linalg.norm(z[:6]), c, B))
         agrees = jnp.abs(z[6] - h) <= 1e-6 * h
         solved = jnp.linalg.norm(_residual(z, c, B, states, norm)) < 1e-13
         off = z.at[:6].add(1e-3 * jnp.arange(1.0, 7.0))  # a direction off the solution

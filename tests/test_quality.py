@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from jaxgws.reference import certified_q
 from jaxgws.solver import SolverOptions, compile_for, ferrari_canny, quality, solve_direction
+from jaxgws.solver.norms import HARD, L1, LINF
 from jaxgws.solver.program import _engine, merge_starts
 from jaxgws.solver.rows import _compact, _over_open
 from jaxgws.solver.support import support_value
@@ -176,7 +177,7 @@ def test_batch_shapes_and_vmap_equal_loop(banana):
 
 def _compiled():
     """Compiled batch shapes of the solver program (one CPU device, hard fingers, L-inf)."""
-    return set(_engine("linf", False, SolverOptions(), tuple(jax.local_devices())).executables)
+    return set(_engine(LINF, HARD, SolverOptions(), tuple(jax.local_devices())).executables)
 
 
 def test_no_recompile_for_same_shapes(drill):
@@ -251,7 +252,7 @@ def test_kkt_stop_and_merging_match_every_polish_l1(drill):
     from jaxgws.grasp import make_grasp
 
     g = make_grasp(c, n, com, mu=0.3)
-    u = jax.jit(jax.vmap(lambda g: solve_direction(g, "l1", False, SolverOptions())))(g)
+    u = jax.jit(jax.vmap(lambda g: solve_direction(g, L1(), HARD, SolverOptions())))(g)
     every = np.asarray(jax.vmap(lambda u, g: support_value(u, g, norm="l1"))(u, g))
     assert np.all(np.asarray(res.q) > 0)
     np.testing.assert_allclose(np.asarray(res.q), every, rtol=1e-8, atol=0)
@@ -365,7 +366,6 @@ BAD = [
     (dict(torque_scale=-1.0), "torque_scale"),
     (dict(norm="l2"), "norm"),
     (dict(contact_model="sticky"), "contact_model"),
-    (dict(method="hull"), "method"),
     (dict(torsion=0.1), "torsion"),
     (dict(contacts=np.full((4, 3), np.nan)), "NaN"),
     (dict(com=np.array([0.0, np.inf, 0.0])), "NaN or inf"),

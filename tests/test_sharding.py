@@ -71,6 +71,7 @@ _TWO_DEVICES = textwrap.dedent(
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.mesh import load_mesh
     from jaxgws.solver import SolverOptions, compile_for, quality
+    from jaxgws.solver.norms import HARD, LINF
     from jaxgws.solver.program import _engine
     from jaxgws.sampling import sample_grasps
     from jaxgws.solver.sharding import _shard_map, sharded
@@ -106,7 +107,7 @@ _TWO_DEVICES = textwrap.dedent(
         u = np.concatenate([h.direction for h in one])  # unique for force-closure grasps only
         np.testing.assert_allclose(both.direction[both.q > 0], u[both.q > 0], atol=1e-6)
     assert 2 <= np.count_nonzero(both.q > 0) <= 14, both.q  # both stages ran, on mixed blocks
-    engine = _engine("linf", False, SolverOptions(), tuple(jax.devices()))
+    engine = _engine(LINF, HARD, SolverOptions(), tuple(jax.devices()))
     assert engine.sharding.mesh.devices.size == 2
     # compile_for compiles ahead of time what a later call of that size runs: nothing is left.
     compile_for(c[:1], n[:1], com, mu=0.3, size=24)

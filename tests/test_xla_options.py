@@ -7,7 +7,9 @@ from conftest import load_certified
 from jaxgws.grasp import make_grasp
 from jaxgws.solver import SolverOptions
 from jaxgws.solver.descent import descend_steps, exact_value
-from jaxgws.solver.per_grasp import _precondition, pick_candidates
+from jaxgws.solver.norms import HARD, LINF
+from jaxgws.solver.numerics import torque_preconditioner as _precondition
+from jaxgws.solver.per_grasp import pick_candidates
 from jaxgws.solver.polish import polish_certified
 from jaxgws.solver.program import _seed_chunk
 from jaxgws.solver.support import contact_matrices, lever_arms
@@ -32,7 +34,7 @@ def test_options_do_not_change_results():
     grasp = make_grasp(d["contacts"][:8], d["normals"][:8], d["com"], mu=0.3).flatten()
     grasp = jax.tree_util.tree_map(np.asarray, grasp)
     options = SolverOptions()
-    plain, tuned = _both(lambda g: _seed_chunk(g, "linf", False, options))
+    plain, tuned = _both(lambda g: _seed_chunk(g, LINF, HARD, options))
     seeds, _, value, starts = plain(grasp)
     np.testing.assert_allclose(tuned(grasp)[2], value, rtol=1e-12)
     rows = np.repeat(np.arange(8), starts.shape[1])
@@ -42,9 +44,9 @@ def test_options_do_not_change_results():
     def descent(first, steps, options):
         def run(lanes, y0):
             def one(g, y):
-                c, B = contact_matrices(g, soft=False)
+                c, B = contact_matrices(g, HARD)
                 scale = _precondition(lever_arms(g))
-                return descend_steps(y, 0.0, c, B, scale, "linf", options.descent, first, steps)
+                return descend_steps(y, 0.0, c, B, scale, LINF, options.descent, first, steps)
 
             return jax.vmap(one)(lanes, y0)[0]
 
@@ -61,14 +63,14 @@ def test_options_do_not_change_results():
     y, tuned_y = descent(0, 10, fine)
     np.testing.assert_allclose(tuned_y, y, atol=1e-9)
     y = y.reshape(starts.shape)
-    plain, tuned = _both(jax.vmap(lambda g, s, y: pick_candidates(g, s, y, "linf", False, options)))
+    plain, tuned = _both(jax.vmap(lambda g, s, y: pick_candidates(g, s, y, LINF, HARD, options)))
     polish_from = np.asarray(plain(grasp, seeds, y))
     np.testing.assert_allclose(np.asarray(tuned(grasp, seeds, y)), polish_from, atol=1e-9)
 
     def polished(g, u0):
-        c, B = contact_matrices(g, soft=False)
-        u, _ = polish_certified(u0, c, B, "linf", 0.1, options.polish_iterations, False)
-        return u, exact_value(u, c, B, "linf")
+        c, B = contact_matrices(g, HARD)
+        u, _ = polish_certified(u0, c, B, LINF, 0.1, options.polish_iterations, False)
+        return u, exact_value(u, c, B, LINF)
 
     plain, tuned = _both(jax.vmap(polished))
     u_plain, v_plain = plain(grasp, polish_from[:, 0])

@@ -39,90 +39,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgws.solver.support import combine, matrix_values, safe_norm
+from jaxgws.solver.norms import Norm
+from jaxgws.solver.numerics import exp_nonpositive, ldl_solve, safe_norm
+from jaxgws.solver.support import matrix_values
 
 _FLAT = 1e-9  # line-search trials within this relative margin above the value count as level
 _STEPS = 2.0 ** -np.arange(8)  # NumPy: importing jaxgws must not start a JAX backend
-_LOG1P_TERMS = 15  # series terms of log1p on [0, 1]: relative error below 5e-16
-_EXP_TERMS = 13  # Taylor terms of exp on [-ln 2 / 2, ln 2 / 2]: relative error below 3e-16
-_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10  # ln 2 = hi + lo
-_ROUNDING = 1.5 * 2.0**52  # adding it rounds a float64 of magnitude below 2^51 to an integer
-_ROUNDING_BITS = int(np.float64(_ROUNDING).view(np.int64))
-
-
-def exp_nonpositive(x: jax.Array) -> jax.Array:
-    """``exp(x)`` for float64 ``x <= 0`` to within 3e-16 relative (``x`` below -708 gives
-    ``exp(-708)``, not 0).
-
-    ``2^k exp(r)`` with ``k`` the nearest integer to ``x / ln 2``, read off the bits of
-    ``x / ln 2 + 1.5 * 2^52``, and ``exp(r)`` a Taylor polynomial. Every operation vectorises on
-    CPU: measured at 2.3 ns per element against 3.7 ns for XLA's ``exp``. The descent evaluates it
-    9 times per contact and step (its 8 line-search trials and its derivatives).
-    """
-    x = jnp.maximum(x, -708.0)
-    k = jax.lax.bitcast_convert_type(x * (1.0 / np.log(2.0)) + _ROUNDING, jnp.int64)
-    k = k - _ROUNDING_BITS
-    kf = k.astype(x.dtype)
-    r = (x - kf * _LN2_HI) - kf * _LN2_LO
-    poly = jnp.full_like(r, 1.0 / math.factorial(_EXP_TERMS))
-    for j in range(_EXP_TERMS - 1, -1, -1):
-        poly = poly * r + 1.0 / math.factorial(j)
-    return poly * jax.lax.bitcast_convert_type((k + 1023) << 52, x.dtype)
-
-
-def _exp_neg_abs(x: jax.Array) -> jax.Array:
-    """``exp(-|x|)`` in ``(0, 1]``: :func:`exp_nonpositive` in float64, XLA's ``exp`` otherwise."""
-    if x.dtype == jnp.float64:
-        return exp_nonpositive(-jnp.abs(x))
-    return jnp.exp(-jnp.abs(x))
-
-
-def _log1p_unit(e: jax.Array) -> jax.Array:
-    """``log1p(e)`` for ``e`` in ``[0, 1]``: ``2 atanh(s)``, ``s = e / (2 + e) <= 1/3``, summed
-    as an odd series."""
-    s = e / (2.0 + e)
-    s2 = s * s
-    series = jnp.full_like(s, 1.0 / (2 * _LOG1P_TERMS - 1))
-    for k in range(_LOG1P_TERMS - 2, -1, -1):
-        series = series * s2 + 1.0 / (2 * k + 1)
-    return 2.0 * s * series
-
-
-@jax.custom_jvp
-def softplus(x: jax.Array) -> jax.Array:
-    """``log(1 + exp(x))`` to within 5e-16 relative, without a ``log`` call.
-
-    ``max(x, 0) + log1p(e)`` with ``e = exp(-|x|)`` in ``(0, 1]``. XLA's CPU backend called the
-    scalar C library for ``log1p`` (11 ns per element, against 3 ns for this form).
-    """
-    return jnp.maximum(x, 0.0) + _log1p_unit(_exp_neg_abs(x))
-
-
-@softplus.defjvp
-def _softplus_jvp(primals, tangents):
-    # The logistic function; autodiff of the kinked form above would give 0 at x = 0.
-    (x,), (dx,) = primals, tangents
-    return softplus(x), jax.nn.sigmoid(x) * dx
-
-
-def _softplus_sigmoid(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """:func:`softplus` and the logistic function of ``x``, from one exponential."""
-    e = _exp_neg_abs(x)
-    inverse = 1.0 / (1.0 + e)
-    return jnp.maximum(x, 0.0) + _log1p_unit(e), jnp.where(x >= 0, inverse, e * inverse)
-
-
-def _logsumexp0(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``log(1 + sum_i exp(x_i))`` over the last axis and the weights ``exp(x_i)`` divided by
-    that sum (the softmax of ``(x, 0)`` less its last entry)."""
-    top = jnp.maximum(jnp.max(x, axis=-1), 0.0)
-    if x.dtype == jnp.float64:
-        terms = exp_nonpositive(x - top[..., None])
-        rest = exp_nonpositive(-top)
-    else:
-        terms, rest = jnp.exp(x - top[..., None]), jnp.exp(-top)
-    total = jnp.sum(terms, axis=-1) + rest
-    return top + jnp.log(total), terms / total[..., None]
 
 
 class DescentOptions(NamedTuple):
@@ -155,45 +77,32 @@ class DescentOptions(NamedTuple):
     coarse_steps: int = 10
 
 
-def _smoothed_from(cu: jax.Array, bu: jax.Array, width: jax.Array, norm: str) -> jax.Array:
+def _smoothed_from(cu: jax.Array, bu: jax.Array, width: jax.Array, norm: Norm) -> jax.Array:
     """:func:`smoothed_value` from ``c_i . u`` ``(..., n)`` and ``B_i u`` ``(..., n, m)``."""
-    a = cu + jnp.sqrt(jnp.sum(bu * bu, axis=-1) + width**2)
-    if norm == "linf":
-        return width * jnp.sum(softplus(a / width), axis=-1)
-    return width * _logsumexp0(a / width)[0]
+    return norm.smoothed(cu + jnp.sqrt(jnp.sum(bu * bu, axis=-1) + width**2), width)
 
 
 def smoothed_value(
-    u: jax.Array, c: jax.Array, B: jax.Array, width: jax.Array, norm: str
+    u: jax.Array, c: jax.Array, B: jax.Array, width: jax.Array, norm: Norm
 ) -> jax.Array:
     """Smooth upper bound ``h_delta(u) >= h(u)`` of the support function (``u``: ``(6,)``)."""
     return _smoothed_from(jnp.sum(c * u, axis=-1), jnp.sum(B * u, axis=-1), width, norm)
 
 
-def exact_value(u: jax.Array, c: jax.Array, B: jax.Array, norm: str) -> jax.Array:
+def exact_value(u: jax.Array, c: jax.Array, B: jax.Array, norm: Norm) -> jax.Array:
     """Exact ``h(u / ||u||)``: the support function at the unit direction of ``u``."""
-    return combine(matrix_values(u, c, B), norm) / jnp.linalg.norm(u)
+    return norm.combine(matrix_values(u, c, B)) / jnp.linalg.norm(u)
 
 
 def _derivatives_from(
-    cu: jax.Array, bu: jax.Array, c: jax.Array, B: jax.Array, width: jax.Array, norm: str
+    cu: jax.Array, bu: jax.Array, c: jax.Array, B: jax.Array, width: jax.Array, norm: Norm
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """:func:`smoothed_derivatives` from ``c_i . u`` ``(n,)`` and ``B_i u`` ``(n, m)``."""
     r = jnp.sqrt(jnp.sum(bu * bu, axis=-1) + width**2)
     a = cu + r
     bb = jnp.sum(B * bu[:, :, None], axis=1)  # B_i^T b_i
     g = c + bb / r[:, None]
-    if norm == "linf":
-        terms, weight = _softplus_sigmoid(a / width)
-        value = width * jnp.sum(terms)
-        grad = jnp.sum(weight[:, None] * g, axis=0)
-        rows, extra = [g], [weight * (1.0 - weight) / width]
-    else:
-        value, weight = _logsumexp0(a / width)
-        value = width * value
-        grad = jnp.sum(weight[:, None] * g, axis=0)
-        rows = [g, grad[None]]
-        extra = [weight / width, jnp.full((1,), -1.0, a.dtype) / width]
+    value, grad, weight, rows, extra = norm.smoothed_terms(a, width, g)
     m = B.shape[1]
     x = jnp.concatenate(rows + [B.reshape(-1, 6), bb])
     w = jnp.concatenate(extra + [jnp.repeat(weight / r, m), -weight / r**3])
@@ -201,7 +110,7 @@ def _derivatives_from(
 
 
 def smoothed_derivatives(
-    u: jax.Array, c: jax.Array, B: jax.Array, width: jax.Array, norm: str
+    u: jax.Array, c: jax.Array, B: jax.Array, width: jax.Array, norm: Norm
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Value, gradient ``(6,)`` and Hessian ``(6, 6)`` of :func:`smoothed_value`, in closed form.
 
@@ -212,32 +121,6 @@ def smoothed_derivatives(
     """
     cu, bu = jnp.sum(c * u, axis=-1), jnp.sum(B * u, axis=-1)
     return _derivatives_from(cu, bu, c, B, width, norm)
-
-
-def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a^-1 b`` for a small symmetric positive definite ``a`` ``(k, k)``, unrolled ``L D L^T``.
-
-    Under vmap this is a few dozen elementwise batch operations; the batched LAPACK call it replaces
-    costs several times more on CPU for 6x6 systems. One reciprocal per pivot and no square root:
-    XLA keeps each divide as a kernel of its own, and a Cholesky factor has 21 of them (the
-    descent's step then ran in 73 kernels, 63 with this form).
-    """
-    k = a.shape[0]
-    low = [[None] * k for _ in range(k)]
-    pivot, inverse = [None] * k, [None] * k
-    for j in range(k):
-        pivot[j] = a[j, j] - sum(low[j][t] * low[j][t] * pivot[t] for t in range(j))
-        inverse[j] = 1.0 / pivot[j]
-        for i in range(j + 1, k):
-            dot = sum(low[i][t] * (low[j][t] * pivot[t]) for t in range(j))
-            low[i][j] = (a[i, j] - dot) * inverse[j]
-    z = [None] * k
-    for i in range(k):
-        z[i] = b[i] - sum(low[i][t] * z[t] for t in range(i))
-    x = [None] * k
-    for i in reversed(range(k)):
-        x[i] = z[i] * inverse[i] - sum(low[t][i] * x[t] for t in range(i + 1, k))
-    return jnp.stack(x)
 
 
 def _trials(y, step, u, cu, bu, c, B, scale, width, norm):
@@ -273,7 +156,7 @@ def _newton(
     c: jax.Array,
     B: jax.Array,
     scale: jax.Array,
-    norm: str,
+    norm: Norm,
     options: DescentOptions,
 ) -> tuple[jax.Array, jax.Array]:
     """One Newton step of the continuation at ``level``: the new unit ``y`` and level."""
@@ -285,7 +168,7 @@ def _newton(
     u = scale * y
     cu, bu = jnp.sum(c * u, axis=-1), jnp.sum(B * u, axis=-1)
     rho = jnp.sqrt(jnp.sum(u * u))
-    exact = combine(cu + safe_norm(bu), norm) / rho
+    exact = norm.combine(cu + safe_norm(bu)) / rho
     # The width applies to c_i . u and B_i u at u = s y, whose length is rho: relative to h(u),
     # not to h(u / rho), or the smoothing would shrink with the torque scale times the object size.
     width = options.width_start * _exp_schedule(level * log_ratio) * exact * rho
@@ -304,7 +187,7 @@ def _newton(
     curvature = hess - jnp.outer(y, hy) - jnp.outer(hy, y) + jnp.outer(y, y) * jnp.sum(y * hy)
     floor = options.floor * _exp_schedule(level * log_floor_ratio)
     system = curvature + floor * value * project + jnp.outer(y, y)
-    step = -spd_solve(system, g)
+    step = -ldl_solve(system, g)
     length = jnp.linalg.norm(step)
     step = step * jnp.minimum(1.0, options.max_step / jnp.maximum(length, 1e-300))
     trial, values = _trials(y, step, u, cu, bu, c, B, scale, width, norm)
@@ -337,7 +220,7 @@ def descend_steps(
     c: jax.Array,
     B: jax.Array,
     scale: jax.Array,
-    norm: str,
+    norm: Norm,
     options: DescentOptions,
     start: int | jax.Array,
     steps: int | jax.Array,
@@ -370,7 +253,7 @@ def descend_steps(
 
 
 def descend(
-    y0: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: str, options: DescentOptions
+    y0: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: Norm, options: DescentOptions
 ) -> jax.Array:
     """Run the whole continuation from the unit start ``y0`` ``(6,)``; returns the final unit ``y``.
 

@@ -3,15 +3,20 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgws.grasp import Grasp
 from jaxgws.solver import seeds as starts
 from jaxgws.solver.descent import descend, exact_value
+from jaxgws.solver.norms import ContactModel, Norm
+from jaxgws.solver.numerics import safe_norm, torque_preconditioner, unit
 from jaxgws.solver.options import SolverOptions
-from jaxgws.solver.polish import multipliers, polish
-from jaxgws.solver.support import combine, contact_matrices, lever_arms, matrix_values, safe_norm
+from jaxgws.solver.polish import multipliers, polish_certified
+from jaxgws.solver.support import contact_matrices, lever_arms, matrix_values
 
 # A Q within this many units of the dtype's rounding of h's terms is noise, not force closure:
 # float32 left Q of 1e-11 .. 6e-9 on grasps that are not force closure.
@@ -34,27 +39,12 @@ def _above_rounding(q: jax.Array, u: jax.Array, c: jax.Array, B: jax.Array) -> j
     return jnp.where(q > rounding_level(u, c, B), q, 0.0)
 
 
-def _precondition(arms: jax.Array) -> jax.Array:
-    """``(6,)`` scale ``s`` with ``u = s * y``: torque coordinates scaled by the rms lever arm."""
-    length = jnp.sqrt(jnp.mean(jnp.sum(arms**2, axis=-1)))
-    length = jnp.where(length > 0, length, 1.0)
-    return jnp.concatenate([jnp.ones(3, arms.dtype), jnp.full(3, 1.0 / length, arms.dtype)])
-
-
-def _unit(x: jax.Array) -> jax.Array:
-    """Rows of ``x`` ``(..., 6)`` scaled to unit length (a zero row becomes ``e_1``)."""
-    length = jnp.linalg.norm(x, axis=-1, keepdims=True)
-    ok = length > 0
-    return jnp.where(ok, x / jnp.where(ok, length, 1.0), jnp.eye(6, dtype=x.dtype)[0])
-
-
 def _lowest(values: jax.Array, k: int) -> jax.Array:
     """Indices ``(k,)`` of the ``k`` lowest of ``values`` ``(m,)``, lowest first (ties: lower index).
 
     Repeated argmins rather than ``lax.top_k``: XLA's SPMD partitioner gathers the whole batch
     before a batched sort or top-k, so a caller's ``jit`` over batch-sharded grasps would not stay
-    data parallel; an argmin partitions along the batch like any reduction. ``k`` is small here,
-    and on CPU the seed stage runs twice as fast as with ``top_k`` (measured on 1,024 drill grasps).
+    data parallel; an argmin partitions along the batch like any reduction, and ``k`` is small.
     """
     big = jnp.finfo(values.dtype).max
     values = jnp.where(jnp.isfinite(values), jnp.minimum(values, big), big)
@@ -69,18 +59,20 @@ def _lowest(values: jax.Array, k: int) -> jax.Array:
     return jnp.stack(picked)
 
 
-def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: str, k: int) -> jax.Array:
+def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: Norm, k: int) -> jax.Array:
     """The ``k`` directions ``(k, 6)`` of ``directions`` ``(m, 6)`` with the lowest exact value."""
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(directions)
     return directions[_lowest(values, min(k, directions.shape[0]))]
 
 
-def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
+def seed_directions(
+    grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions
+) -> jax.Array:
     """Candidate directions ``(k, 6)`` for ONE grasp: pair screws, best contact screws, best randoms.
 
     ``k = n (n - 1) + n * screw_starts + random_starts``.
     """
-    c, B = contact_matrices(grasp, soft=soft)
+    c, B = contact_matrices(grasp, model)
     arms = lever_arms(grasp)
     randoms = starts.random_directions(options.random_directions, c.dtype)
     axes = starts.lattice_axes(options.screw_axes, c.dtype)
@@ -90,13 +82,13 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
         """The best ``screw_starts`` unit screws about the contact at lever ``arm``."""
         products, size = starts.screw_products(rows, arm, axes)
         values = products[:, :n] + safe_norm(products[:, n:].reshape(axes.shape[0], n, -1))
-        h = jax.vmap(lambda v: combine(v, norm))(values) / size
+        h = jax.vmap(lambda v: norm.combine(v))(values) / size
         picked = _lowest(h, min(options.screw_starts, axes.shape[0]))
-        return _unit(jax.vmap(lambda e: starts.screw(e, arm))(axes[picked]))
+        return unit(jax.vmap(lambda e: starts.screw(e, arm))(axes[picked]))
 
     return jnp.concatenate(
         [
-            _unit(starts.pair_axes(arms)),
+            unit(starts.pair_axes(arms)),
             jax.vmap(best_screws)(arms).reshape(-1, 6),
             _best(randoms, c, B, norm, options.random_starts),
         ]
@@ -105,106 +97,145 @@ def seed_directions(grasp: Grasp, norm: str, soft: bool, options: SolverOptions)
 
 def _start_order(values: jax.Array, options: SolverOptions) -> jax.Array:
     """Indices ``(S,)`` of the seeds the descents start from, by their exact ``values`` ``(k,)``,
-    best first; the descents run in ``y = u / s`` (``_unit(seeds[order] / scale)``)."""
+    best first; the descents run in ``y = u / s`` (``unit(seeds[order] / scale)``)."""
     return _lowest(values, min(options.descent_starts, values.shape[0]))
 
 
 def pick_candidates(
-    grasp: Grasp, seeds: jax.Array, y: jax.Array, norm: str, soft: bool, options: SolverOptions
+    grasp: Grasp,
+    seeds: jax.Array,
+    y: jax.Array,
+    norm: Norm,
+    model: ContactModel,
+    options: SolverOptions,
 ) -> jax.Array:
     """The directions to polish ``(p, 6)``, the best first, among ``seeds`` ``(k, 6)`` and the
     descended ``y`` ``(S, 6)`` (preconditioned; a non-finite row is a dropped start)."""
-    c, B = contact_matrices(grasp, soft=soft)
-    scale = _precondition(lever_arms(grasp))
+    c, B = contact_matrices(grasp, model)
+    scale = torque_preconditioner(lever_arms(grasp))
     kept = jnp.all(jnp.isfinite(y), axis=-1, keepdims=True)
-    found = jnp.concatenate([seeds, jnp.where(kept, _unit(scale * y), jnp.nan)])
+    found = jnp.concatenate([seeds, jnp.where(kept, unit(scale * y), jnp.nan)])
     return _best(found, c, B, norm, options.polish_candidates)
 
 
 def descend_candidates(
-    grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
+    grasp: Grasp, seeds: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
 ) -> jax.Array:
     """Descend from the best of ``seeds`` ``(k, 6)``; the directions to polish ``(p, 6)``, the best
     direction met first (``p = polish_candidates``)."""
-    c, B = contact_matrices(grasp, soft=soft)
-    scale = _precondition(lever_arms(grasp))
+    c, B = contact_matrices(grasp, model)
+    scale = torque_preconditioner(lever_arms(grasp))
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
-    y0 = _unit(seeds[_start_order(values, options)] / scale)
+    y0 = unit(seeds[_start_order(values, options)] / scale)
     y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
-    return pick_candidates(grasp, seeds, y, norm, soft, options)
+    return pick_candidates(grasp, seeds, y, norm, model, options)
 
 
-def _value_or_inf(u: jax.Array, c: jax.Array, B: jax.Array, norm: str) -> jax.Array:
+def _value_or_inf(u: jax.Array, c: jax.Array, B: jax.Array, norm: Norm) -> jax.Array:
     v = exact_value(u, c, B, norm)
     return jnp.where(jnp.isfinite(v), v, jnp.inf)
 
 
-BEST, LAST = -1, -2  # polish sources besides the candidates: the best point so far, the last result
+class PolishSchedule(NamedTuple):
+    """The solver's polishes in order, one entry per round (every field ``(R,)``, NumPy).
+
+    Attributes:
+      candidate: the descent candidate a round starts from (used where ``from_candidate``).
+      from_candidate: whether the round starts from a candidate; else from the best point so far
+        or, with ``from_last``, from the previous round's result.
+      from_last: see ``from_candidate``.
+      threshold: the state-detection tolerance.
+      local: whether the tolerances are contact-relative.
+    """
+
+    candidate: np.ndarray
+    from_candidate: np.ndarray
+    from_last: np.ndarray
+    threshold: np.ndarray
+    local: np.ndarray
+
+    def start(self, k, candidates: jax.Array, best: jax.Array, last: jax.Array) -> jax.Array:
+        """The start of round ``k`` (``candidates`` ``(..., p, 6)``, ``best``/``last`` ``(..., 6)``)."""
+        take = jnp.asarray(self.candidate)[k]
+        candidate = jnp.take(candidates, take, axis=-2)
+        other = jnp.where(jnp.asarray(self.from_last)[k], last, best)
+        return jnp.where(jnp.asarray(self.from_candidate)[k], candidate, other)
 
 
-def polish_schedule(candidates: int, options: SolverOptions) -> tuple[tuple[int, float, bool], ...]:
-    """The solver's polishes as ``(source, threshold, local)``, in order.
-
-    Every candidate (``source`` its index, best first) with every threshold, then two polishes with
-    contact-relative tolerances (``local``), the first from the best point so far, the second from
-    the first's result: they land grasps at the boundary of force closure (tiny h, all contacts
+def polish_schedule(candidates: int, options: SolverOptions) -> PolishSchedule:
+    """Every candidate (best first) with every threshold, then two polishes with
+    contact-relative tolerances, the first from the best point so far, the second from the
+    first's result: they land grasps at the boundary of force closure (tiny h, all contacts
     nearly hinged) on h = 0 exactly. The first rounds (candidate 0 with each threshold) are the
     ones the batched solver runs until a KKT point.
     """
-    rounds = [(k, t, False) for k in range(candidates) for t in options.polish_thresholds]
-    return (*rounds, (BEST, 0.01, True), (LAST, 0.01, True))
+    thresholds = options.polish_thresholds
+    rounds = candidates * len(thresholds)
+    edge = np.ones(2, bool)  # the two contact-relative rounds
+    return PolishSchedule(
+        candidate=np.concatenate([np.repeat(np.arange(candidates), len(thresholds)), [0, 0]]),
+        from_candidate=np.concatenate([np.ones(rounds, bool), ~edge]),
+        from_last=np.concatenate([np.zeros(rounds, bool), [False, True]]),
+        threshold=np.asarray(list(thresholds) * candidates + [0.01, 0.01]),
+        local=np.concatenate([np.zeros(rounds, bool), edge]),
+    )
 
 
 def polish_rounds(
     grasp: Grasp,
     polish_from: jax.Array,
     best: jax.Array,
-    norm: str,
-    soft: bool,
+    norm: Norm,
+    model: ContactModel,
     options: SolverOptions,
 ) -> jax.Array:
     """Every polish of :func:`polish_schedule` from ``polish_from`` ``(p, 6)``; the best of them
     and ``best``."""
-    c, B = contact_matrices(grasp, soft=soft)
+    c, B = contact_matrices(grasp, model)
     # One after another in a single scan, so that one polish body is compiled (two copies, for the
     # parallel polishes and the edge polishes, cost 2 s more to compile; the parallel width gained
     # no speed).
-    source, threshold, local = zip(*polish_schedule(polish_from.shape[0], options), strict=True)
+    schedule = polish_schedule(polish_from.shape[0], options)
+    threshold = jnp.asarray(schedule.threshold, c.dtype)
 
-    def one_round(carry, x):
+    def one_round(carry, k):
         best, best_value, last = carry
-        source, threshold, local = x
-        candidate = polish_from[jnp.maximum(source, 0)]
-        u0 = jnp.where(source >= 0, candidate, jnp.where(source == BEST, best, last))
-        u = polish(u0, c, B, norm, threshold, options.polish_iterations, local=local)
+        u0 = schedule.start(k, polish_from, best, last)
+        local = jnp.asarray(schedule.local)[k]
+        u = polish_certified(u0, c, B, norm, threshold[k], options.polish_iterations, local)[0]
         v = _value_or_inf(u, c, B, norm)
         better = v < best_value
         return (jnp.where(better, u, best), jnp.where(better, v, best_value), u), None
 
-    xs = (jnp.asarray(source), jnp.asarray(threshold, c.dtype), jnp.asarray(local))
     start = (best, _value_or_inf(best, c, B, norm), best)
-    (best, _, _), _ = jax.lax.scan(one_round, start, xs)
+    (best, _, _), _ = jax.lax.scan(one_round, start, jnp.arange(len(schedule.local)))
     return best
 
 
 def refine_direction(
-    grasp: Grasp, seeds: jax.Array, norm: str, soft: bool, options: SolverOptions
+    grasp: Grasp, seeds: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
 ) -> jax.Array:
     """Descend from the best of ``seeds`` ``(k, 6)`` and polish; the best unit direction ``(6,)``."""
-    polish_from = descend_candidates(grasp, seeds, norm, soft, options)
-    return polish_rounds(grasp, polish_from, polish_from[0], norm, soft, options)
+    polish_from = descend_candidates(grasp, seeds, norm, model, options)
+    return polish_rounds(grasp, polish_from, polish_from[0], norm, model, options)
 
 
-def solve_direction(grasp: Grasp, norm: str, soft: bool, options: SolverOptions) -> jax.Array:
+def solve_direction(
+    grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions
+) -> jax.Array:
     """The minimising unit direction ``(6,)`` for ONE grasp (``contacts``: ``(n, 3)``)."""
-    return refine_direction(grasp, seed_directions(grasp, norm, soft, options), norm, soft, options)
+    return refine_direction(
+        grasp, seed_directions(grasp, norm, model, options), norm, model, options
+    )
 
 
-def _finish_one(grasp: Grasp, u: jax.Array, norm: str, soft: bool, options: SolverOptions):
+def _finish_one(
+    grasp: Grasp, u: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
+):
     """``(q, u, closure)`` at the direction ``u``, with the envelope-theorem gradient of q."""
     u = jax.lax.stop_gradient(u)
-    c, B = contact_matrices(grasp, soft=soft)
-    q = combine(matrix_values(u, c, B), norm)
+    c, B = contact_matrices(grasp, model)
+    q = norm.combine(matrix_values(u, c, B))
     # Envelope theorem: dQ = u* . dg with the contact forces of the optimal subgradient held fixed
     # (q = u* . g at the optimum). Differentiating h itself would be wrong at the kinks where the
     # minimiser sits: a hinged contact contributes a share s_i in [0, 1], not 0 or 1.

@@ -26,7 +26,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxgws.solver.support import combine, matrix_values, safe_norm
+from jaxgws.solver.norms import ContactStates, Norm
+from jaxgws.solver.numerics import elimination_solve, safe_norm
+from jaxgws.solver.support import matrix_values
 
 _DAMPING = (1.0, 0.5, 0.25, 0.1, 0.03)
 
@@ -45,58 +47,26 @@ def _states(
     c: jax.Array,
     B: jax.Array,
     threshold: float | jax.Array,
-    norm: str,
+    norm: Norm,
     local: bool | jax.Array = False,
 ):
     bu, t, a, _ = _pieces(u, c, B)
-    value = combine(a, norm)
+    value = norm.combine(a)
     # Tolerances relative to h, or (local) to each contact's own tangential size: near the boundary
     # of force closure h is tiny while every contact is close to, not on, its hinge.
     tol = threshold * jnp.where(local, jnp.maximum(value, t), value)
-    if norm == "linf":
-        flat = t < tol
-        disk = flat & (a > tol)
-        apex = flat & (jnp.abs(a) <= tol)
-        hinge = ~flat & (jnp.abs(a) <= tol)
-        inactive = ~flat & (a < -tol)
-    else:
-        tied = a >= value - tol
-        disk = tied & (t < tol)
-        hinge = tied & ~disk  # "tied, smooth" for L1
-        inactive = ~tied
-        apex = jnp.zeros_like(tied)
-    return disk, hinge, inactive, apex
+    return norm.states(a, t, value, tol)
 
 
-def _residual(z, c, B, states, norm):
-    disk, hinge, inactive, apex = states
+def _residual(z, c, B, states: ContactStates, norm: Norm):
+    """Residual ``(N,)`` of the optimality system at ``z = (u, Q, multipliers)``."""
     n, m, _ = B.shape
     u, q = z[:6], z[6]
     bu, t, a, smooth = _pieces(u, c, B)
     p = z[7:].reshape(n, m + 1)
-    weight, tangent = p[:, 0], p[:, 1:]
-    spread = jnp.sum(B * tangent[:, :, None], axis=1)
-    if norm == "linf":
-        g = jnp.select(
-            [disk[:, None], apex[:, None], hinge[:, None], inactive[:, None]],
-            [c + spread, weight[:, None] * c + spread, weight[:, None] * smooth, 0.0 * smooth],
-            smooth,
-        )
-        disk_eq = jnp.concatenate([weight[:, None], bu], axis=1)
-        apex_eq = jnp.concatenate([a[:, None], bu], axis=1)
-        hinge_eq = jnp.concatenate([a[:, None], tangent], axis=1)
-        local = jnp.select(
-            [disk[:, None], apex[:, None], hinge[:, None]], [disk_eq, apex_eq, hinge_eq], p
-        )
-    else:
-        g = jnp.select(
-            [disk[:, None], hinge[:, None]],
-            [weight[:, None] * c + spread, weight[:, None] * smooth],
-            0.0 * smooth,
-        )
-        tied_eq = jnp.concatenate([(a - q)[:, None], tangent], axis=1)
-        disk_eq = jnp.concatenate([(jnp.sum(c * u, axis=-1) - q)[:, None], bu], axis=1)
-        local = jnp.select([disk[:, None], hinge[:, None]], [disk_eq, tied_eq], p)
+    spread = jnp.sum(B * p[:, 1:, None], axis=1)
+    cu = jnp.sum(c * u, axis=-1)
+    g, local = norm.optimality(states, c, smooth, spread, p, a, cu, bu, q)
     stationary = q * u - jnp.sum(g, axis=0)
     return jnp.concatenate([stationary, (jnp.sum(u * u) - 1.0)[None], local.reshape(-1)])
 
@@ -110,7 +80,6 @@ def _jacobian(z, c, B, states, norm):
     ``a_i``, which is ``c_i + B_i^T e_i``, the rows of ``B_i``, and a 0/1 diagonal for the
     multipliers a state fixes at 0.
     """
-    disk, hinge, inactive, apex = states
     n, m, _ = B.shape
     u, q = z[:6], z[6]
     bu, t, _, smooth = _pieces(u, c, B)
@@ -121,25 +90,9 @@ def _jacobian(z, c, B, states, norm):
     bt = jnp.sum(B * (bu / jnp.where(t > 0, t, 1.0)[:, None])[:, :, None], axis=1)
     gram = jnp.sum(B[:, :, :, None] * B[:, :, None, :], axis=1) - bt[:, :, None] * bt[:, None, :]
     curv = jnp.where(t > 0, 1.0 / jnp.where(t > 0, t, 1.0), 0.0)[:, None, None] * gram
-    zero = jnp.zeros_like(weight)
-    one = jnp.ones_like(weight)
-    if norm == "linf":
-        active = ~(disk | hinge | inactive | apex)
-        coef = jnp.where(active, 1.0, jnp.where(hinge, weight, 0.0))
-        wcol = jnp.where(apex[:, None], c, jnp.where(hinge[:, None], smooth, 0.0))
-        spread = disk | apex
-        row0_u = jnp.where((apex | hinge)[:, None], smooth, 0.0)
-        row0_q = zero
-        row0_d = jnp.where(apex | hinge, 0.0, one)
-        rows_b = disk | apex
-    else:
-        coef = jnp.where(hinge, weight, 0.0)
-        wcol = jnp.where(disk[:, None], c, jnp.where(hinge[:, None], smooth, 0.0))
-        spread = disk
-        row0_u = jnp.where(disk[:, None], c, jnp.where(hinge[:, None], smooth, 0.0))
-        row0_q = jnp.where(disk | hinge, -1.0, 0.0)
-        row0_d = jnp.where(disk | hinge, 0.0, one)
-        rows_b = disk
+    coef, wcol, spread, row0_u, row0_q, row0_d, rows_b = norm.jacobian_terms(
+        states, c, smooth, weight
+    )
     eye = jnp.eye(6, dtype=dtype)
     top_u = q * eye - jnp.sum(coef[:, None, None] * curv, axis=0)
     tcols = jnp.where(spread[:, None, None], B, 0.0)  # (n, m, 6): the rows of B_i^T's columns
@@ -155,30 +108,6 @@ def _jacobian(z, c, B, states, norm):
     ).reshape(-1)
     local = jnp.concatenate([local_u, local_q, jnp.diag(diag)], axis=1)
     return jnp.concatenate([top, norm_row, local], axis=0).astype(dtype)
-
-
-def _spd_solve(a: jax.Array, b: jax.Array, floor: jax.Array) -> jax.Array:
-    """``a^-1 b`` for a symmetric positive definite ``a`` ``(k, k)``, by Gaussian elimination.
-
-    No pivoting is needed for a positive definite matrix; pivots are floored at ``floor`` so that
-    rounding cannot produce a NaN. Each step eliminates one unknown from the trailing block, which
-    shrinks (static slices, unrolled), then back-substitution: about ``k^3 / 3`` updates against
-    ``k^3`` for Gauss-Jordan, which made polishes 10-20% slower. It keeps the solver free of
-    LAPACK, whose batched CPU kernels block on XLA's thread pool and deadlock when several device
-    programs run at once on a few cores.
-    """
-    k = a.shape[0]
-    block = jnp.concatenate([a, b[:, None]], axis=1)
-    rows = []  # row j of the eliminated system, scaled by its pivot: (1, l_j, z_j), k + 1 - j long
-    for _ in range(k):
-        row = block[0] / jnp.maximum(block[0, 0], floor)
-        rows.append(row)
-        block = block[1:, 1:] - block[1:, :1] * row[None, 1:]
-    x = []  # x_{k-1}, ..., x_j
-    for row in reversed(rows):
-        later = jnp.stack(x[::-1]) if x else jnp.zeros(0, a.dtype)
-        x.append(row[-1] - jnp.sum(row[1:-1] * later))
-    return jnp.stack(x[::-1])
 
 
 def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -197,7 +126,7 @@ def _least_squares(a: jax.Array, b: jax.Array) -> jax.Array:
     ata = a.T @ a
     ridge = 1e-12 * (jnp.trace(ata) + jnp.finfo(a.dtype).tiny)
     regular = ata + ridge * jnp.eye(a.shape[1], dtype=a.dtype)
-    return _spd_solve(regular, a.T @ b, ridge) / cols
+    return elimination_solve(regular, a.T @ b, ridge) / cols
 
 
 def _newton(u0, c, B, norm, threshold, iterations, local):
@@ -209,7 +138,7 @@ def _newton(u0, c, B, norm, threshold, iterations, local):
     def residual(z: jax.Array) -> jax.Array:
         return _residual(z, c, B, states, norm)
 
-    value = combine(matrix_values(u0, c, B), norm)
+    value = norm.combine(matrix_values(u0, c, B))
     z = jnp.concatenate([u0, value[None], jnp.zeros(n * (m + 1), u0.dtype)])
     # The system is linear in (Q, multipliers) for a fixed u: start from their least-squares values.
     jac = _jacobian(z, c, B, states, norm)
@@ -239,33 +168,13 @@ def _direction(z: jax.Array, u0: jax.Array) -> jax.Array:
     return jnp.where(ok, u / jnp.where(ok, jnp.linalg.norm(u), 1.0), u0 / jnp.linalg.norm(u0))
 
 
-def polish(
-    u0: jax.Array,
-    c: jax.Array,
-    B: jax.Array,
-    norm: str,
-    threshold: float | jax.Array,
-    iterations: int = 10,
-    local: bool | jax.Array = False,
-) -> jax.Array:
-    """Newton-solve the optimality system for the contact states read off ``u0`` ``(6,)``.
-
-    ``threshold``: relative tolerance that decides the states (e.g. ``|a_i| <= threshold * h`` is a
-    hinge; with ``local``, ``threshold * max(h, ||B_i u||)``). Both may be traced, so that one
-    compiled polish serves every tolerance. Returns the unit direction ``(6,)`` found (possibly no
-    better than ``u0``).
-    """
-    z, _ = _newton(u0, c, B, norm, threshold, iterations, local)
-    return _direction(z, u0)
-
-
 # A polished point is a KKT point when its residual is at rounding level (relative to the size of
 # the contact wrenches), its Newton Q matches h(u), and its multipliers are feasible.
 _KKT_RESIDUAL = 1e-12
 _KKT_SLACK = 1e-9
 
 
-def is_kkt_point(z: jax.Array, c: jax.Array, B: jax.Array, states, norm: str) -> jax.Array:
+def is_kkt_point(z: jax.Array, c: jax.Array, B: jax.Array, states, norm: Norm) -> jax.Array:
     """Whether ``z = (u, Q, multipliers)`` solves the optimality system with feasible multipliers.
 
     Then ``Q u`` is a subgradient of ``h`` at ``u``: a convex combination of support points of
@@ -274,21 +183,13 @@ def is_kkt_point(z: jax.Array, c: jax.Array, B: jax.Array, states, norm: str) ->
     on such a point by at most 1.2e-8 relative: which stationary point is found is decided by the
     descents' starts, not by the polish.
     """
-    disk, hinge, _, apex = states
     n, m, _ = B.shape
     u = z[:6] / jnp.linalg.norm(z[:6])
-    value = combine(matrix_values(u, c, B), norm)
+    value = norm.combine(matrix_values(u, c, B))
     size = jnp.maximum(1.0, jnp.maximum(jnp.max(jnp.abs(c)), jnp.max(jnp.abs(B))))
     p = z[7:].reshape(n, m + 1)
     weight, tangential = p[:, 0], safe_norm(p[:, 1:])
-    low, high = -_KKT_SLACK, 1.0 + _KKT_SLACK
-    if norm == "linf":
-        feasible = jnp.where(hinge | apex, (weight >= low) & (weight <= high), True)
-        feasible &= jnp.where(disk, tangential <= high, True)
-        feasible &= jnp.where(apex, tangential <= weight + _KKT_SLACK, True)
-    else:
-        feasible = jnp.where(hinge | disk, weight >= low, True)
-        feasible &= jnp.where(disk, tangential <= weight + _KKT_SLACK, True)
+    feasible = norm.feasible(states, weight, tangential, _KKT_SLACK)
     solved = jnp.linalg.norm(_residual(z, c, B, states, norm)) <= _KKT_RESIDUAL * size
     agrees = jnp.abs(z[6] - value) <= _KKT_SLACK * value
     return jnp.all(feasible) & solved & agrees & jnp.all(jnp.isfinite(z))
@@ -298,36 +199,42 @@ def polish_certified(
     u0: jax.Array,
     c: jax.Array,
     B: jax.Array,
-    norm: str,
+    norm: Norm,
     threshold: float | jax.Array,
     iterations: int = 10,
     local: bool | jax.Array = False,
 ) -> tuple[jax.Array, jax.Array]:
-    """:func:`polish`, and whether the result is a KKT point (:func:`is_kkt_point`)."""
+    """Newton-solve the optimality system for the contact states read off ``u0`` ``(6,)``; the
+    unit direction found ``(6,)`` (possibly no better than ``u0``) and whether it is a KKT point
+    (:func:`is_kkt_point`).
+
+    ``threshold``: relative tolerance that decides the states (e.g. ``|a_i| <= threshold * h`` is a
+    hinge; with ``local``, ``threshold * max(h, ||B_i u||)``). Both may be traced, so that one
+    compiled polish serves every tolerance.
+    """
     z, states = _newton(u0, c, B, norm, threshold, iterations, local)
     return _direction(z, u0), is_kkt_point(z, c, B, states, norm)
 
 
 def multipliers(
-    u: jax.Array, c: jax.Array, B: jax.Array, norm: str, threshold: float = 1e-4
+    u: jax.Array, c: jax.Array, B: jax.Array, norm: Norm, threshold: float = 1e-4
 ) -> tuple[jax.Array, jax.Array]:
     """Contact multipliers at a minimiser ``u`` ``(6,)``: ``(s (n,), tau (n, m))``.
 
     The subgradient that certifies optimality is ``g = sum_i s_i c_i + B_i^T tau_i`` (contact ``i``
     pushes with normal force ``s_i`` and tangential force ``tau_i`` in its frame). The multipliers
-    come from the optimality system of :func:`polish` solved by least squares with ``u`` fixed;
+    come from the optimality system of :func:`polish_certified` solved by least squares with ``u`` fixed;
     they are what the envelope theorem differentiates when contacts sit on kinks.
     """
     n, m, _ = B.shape
     u = u / jnp.linalg.norm(u)
     states = _states(u, c, B, threshold, norm)
-    disk, hinge, inactive, apex = states
 
     def residual(z: jax.Array) -> jax.Array:
         return _residual(z, c, B, states, norm)
 
     z = jnp.concatenate(
-        [u, combine(matrix_values(u, c, B), norm)[None], jnp.zeros(n * (m + 1), u.dtype)]
+        [u, norm.combine(matrix_values(u, c, B))[None], jnp.zeros(n * (m + 1), u.dtype)]
     )
     jac = _jacobian(z, c, B, states, norm)
     z = z.at[6:].add(-_least_squares(jac[:, 6:], residual(z)))
@@ -335,21 +242,4 @@ def multipliers(
     bu = jnp.einsum("nmk,k->nm", B, u)
     t = safe_norm(bu)
     unit = bu / jnp.where(t > 0, t, 1.0)[:, None]
-    weight, tangent = p[:, 0], p[:, 1:]
-    if norm == "linf":
-        s = jnp.select(
-            [disk, apex, hinge, inactive],
-            [jnp.ones_like(weight), weight, weight, 0.0 * weight],
-            1.0,
-        )
-        tau = jnp.select(
-            [disk[:, None], apex[:, None], hinge[:, None], inactive[:, None]],
-            [tangent, tangent, weight[:, None] * unit, 0.0 * unit],
-            unit,
-        )
-    else:
-        s = jnp.where(disk | hinge, weight, 0.0)
-        tau = jnp.select(
-            [disk[:, None], hinge[:, None]], [tangent, weight[:, None] * unit], 0.0 * unit
-        )
-    return s, tau
+    return norm.forces(states, p[:, 0], p[:, 1:], unit)

@@ -26,6 +26,7 @@ value is re-evaluated differentiably, so ``jax.grad`` needs no differentiation t
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,14 +34,13 @@ import numpy as np
 
 from jaxgws.grasp import Grasp
 from jaxgws.solver.descent import descend_steps, exact_value
+from jaxgws.solver.norms import ContactModel, Norm
+from jaxgws.solver.numerics import torque_preconditioner, unit
 from jaxgws.solver.options import SolverOptions
 from jaxgws.solver.per_grasp import (
-    BEST,
     _above_rounding,
     _finish_one,
-    _precondition,
     _start_order,
-    _unit,
     _value_or_inf,
     pick_candidates,
     polish_schedule,
@@ -58,26 +58,26 @@ from jaxgws.solver.rows import (
     _pow2,
     _take,
 )
-from jaxgws.solver.support import combine, contact_matrices, lever_arms, matrix_values
+from jaxgws.solver.support import contact_matrices, lever_arms, matrix_values
 from jaxgws.solver.xla_options import options_for
 
 
-def _seed_chunk(grasp: Grasp, norm: str, soft: bool, options: SolverOptions):
+def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions):
     """Seeds ``(b, k, 6)``, the best one ``(b, 6)`` and its exact value ``(b,)``, and the descents'
     starts ``(b, S, 6)`` (preconditioned)."""
 
     def one(g: Grasp):
-        seeds = seed_directions(g, norm, soft, options)
-        c, B = contact_matrices(g, soft=soft)
+        seeds = seed_directions(g, norm, model, options)
+        c, B = contact_matrices(g, model)
         values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
         order = _start_order(values, options)  # its first is the best seed
-        y0 = _unit(seeds[order] / _precondition(lever_arms(g)))
+        y0 = unit(seeds[order] / torque_preconditioner(lever_arms(g)))
         best = seeds[order[0]]
         # A best seed at rounding level certifies Q = 0: the grasp skips the descent.
         return (
             seeds,
             best,
-            _above_rounding(combine(matrix_values(best, c, B), norm), best, c, B),
+            _above_rounding(norm.combine(matrix_values(best, c, B)), best, c, B),
             y0,
         )
 
@@ -114,7 +114,9 @@ def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     )
 
 
-def _descend_open(grasp: Grasp, y0: jax.Array, open_: jax.Array, norm: str, soft: bool, options):
+def _descend_open(
+    grasp: Grasp, y0: jax.Array, open_: jax.Array, norm: Norm, model: ContactModel, options
+):
     """The descended starts ``(b, S, 6)`` of the open grasps (NaN rows: merged starts).
 
     The descents run one row per start, on the starts still kept, in pieces that end at the steps
@@ -132,8 +134,8 @@ def _descend_open(grasp: Grasp, y0: jax.Array, open_: jax.Array, norm: str, soft
 
         def run(rows, part):
             def one(g: Grasp, y: jax.Array, level: jax.Array):
-                c, B = contact_matrices(g, soft=soft)
-                scale = _precondition(lever_arms(g))
+                c, B = contact_matrices(g, model)
+                scale = torque_preconditioner(lever_arms(g))
                 return descend_steps(y, level, c, B, scale, norm, options.descent, first, steps)
 
             return jax.vmap(one)(_take(grasp, rows // count), *part)
@@ -150,58 +152,69 @@ def _descend_open(grasp: Grasp, y0: jax.Array, open_: jax.Array, norm: str, soft
     return jnp.where(kept[..., None], y, jnp.nan)
 
 
-def _polish_open(grasp, polish_from, value, open_, norm: str, soft: bool, options):
+class _PolishState(NamedTuple):
+    """The polish rounds' state over the rows of one device (``b`` grasps).
+
+    Attributes:
+      best: ``(b, 6)`` best direction so far.
+      value: ``(b,)`` its exact value.
+      last: ``(b, 6)`` the previous round's result.
+      pending: ``(b,)`` whether the grasp runs the next round.
+    """
+
+    best: jax.Array
+    value: jax.Array
+    last: jax.Array
+    pending: jax.Array
+
+
+def _polish_open(grasp, polish_from, value, open_, norm: Norm, model: ContactModel, options):
     """The best direction ``(b, 6)`` of every open grasp, polishing only while it pays.
 
     The best descent result is polished with each threshold in turn until a polish lands on a KKT
-    point; only the grasps where none does run the rest of :func:`polish_schedule` (up to about
-    20% of force-closure grasps on the YCB pools): 1.4-3.2 polishes per grasp instead of 11. On
-    up to 512 force-closure grasps per object (L-inf, L1, lam = 10, soft fingers), Q stays within
-    1.2e-8 relative of running every polish on every grasp. Each round runs the chunks of the
-    grasps it polishes only, in schedule order.
+    point; only the grasps where none does run the rest of :func:`polish_schedule`. Each round
+    runs the chunks of the grasps it polishes only, in schedule order.
     """
     b = polish_from.shape[0]
     chunk = _chunk(b, REFINE_CHUNK)
     schedule = polish_schedule(polish_from.shape[1], options)
     first = len(options.polish_thresholds)  # candidate 0 with every threshold
-    source, threshold, local = (np.asarray(x) for x in zip(*schedule, strict=True))
-    source, local = jnp.asarray(source, jnp.int32), jnp.asarray(local)
-    threshold = jnp.asarray(threshold, polish_from.dtype)
+    local = jnp.asarray(schedule.local)
+    threshold = jnp.asarray(schedule.threshold, polish_from.dtype)
 
-    def round_(k, state):
-        index, pending = _compact(state[3], chunk)
+    def round_(k, state: _PolishState) -> _PolishState:
+        index, pending = _compact(state.pending, chunk)
 
-        def run(rows, part):
-            b_, v_, l_, _ = part
+        def run(rows, part: _PolishState) -> _PolishState:
             g, from_ = _take((grasp, polish_from), rows)
-            candidate = from_[:, jnp.maximum(source[k], 0)]
-            u0 = jnp.where(source[k] >= 0, candidate, jnp.where(source[k] == BEST, b_, l_))
+            u0 = schedule.start(k, from_, part.best, part.last)
 
             def one(g: Grasp, u0: jax.Array):
-                c, B = contact_matrices(g, soft=soft)
+                c, B = contact_matrices(g, model)
                 u, kkt = polish_certified(
                     u0, c, B, norm, threshold[k], options.polish_iterations, local[k]
                 )
                 return u, _value_or_inf(u, c, B, norm), kkt
 
             u, v, kkt = jax.vmap(one)(g, u0)
-            better = v < v_
-            new = (
-                jnp.where(better[:, None], u, b_),
-                jnp.where(better, v, v_),
+            better = v < part.value
+            return _PolishState(
+                jnp.where(better[:, None], u, part.best),
+                jnp.where(better, v, part.value),
                 u,
                 (k >= first) | ~kkt,  # after the first rounds every open grasp runs them all
             )
-            return new
 
         return _over_open(index, pending, chunk, run, state)
 
     start = polish_from[:, 0]
-    state = (start, value, start, open_)
-    return jax.lax.fori_loop(0, len(schedule), round_, state)[0]
+    state = _PolishState(start, value, start, open_)
+    return jax.lax.fori_loop(0, len(schedule.local), round_, state).best
 
 
-def _solve_rows(grasp: Grasp, valid: jax.Array, norm: str, soft: bool, options: SolverOptions):
+def _solve_rows(
+    grasp: Grasp, valid: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
+):
     """The solver's unit direction ``(b, 6)`` for the grasps of one device (``valid`` ``(b,)``:
     the rows that are grasps rather than padding), as one program.
 
@@ -211,7 +224,7 @@ def _solve_rows(grasp: Grasp, valid: jax.Array, norm: str, soft: bool, options: 
     stop after them.
     """
     b = grasp.mu.shape[0]
-    static = (norm, soft, options)
+    static = (norm, model, options)
     seeds, best, value, y0 = _in_chunks(
         lambda g: _seed_chunk(g, *static), grasp, _chunk(b, SEED_CHUNK)
     )
@@ -224,7 +237,7 @@ def _solve_rows(grasp: Grasp, valid: jax.Array, norm: str, soft: bool, options: 
     def candidates(rows, part):
         def one(g: Grasp, s: jax.Array, y: jax.Array):
             polish_from = pick_candidates(g, s, y, *static)
-            c, B = contact_matrices(g, soft=soft)
+            c, B = contact_matrices(g, model)
             return polish_from, _value_or_inf(polish_from[0], c, B, norm)
 
         return jax.vmap(one)(*_take((grasp, seeds, found), rows))
@@ -253,10 +266,12 @@ def _layout(count: int, share: int, parts: int) -> tuple[np.ndarray, np.ndarray,
     return np.minimum(take, max(count - 1, 0)), valid, held
 
 
-def _on_devices(grasp: Grasp, valid: jax.Array, norm: str, soft: bool, options, devices: tuple):
+def _on_devices(
+    grasp: Grasp, valid: jax.Array, norm: Norm, model: ContactModel, options, devices: tuple
+):
     """:func:`_solve_rows` on every device's share of the rows (``shard_map`` over a 1-D mesh of
     ``devices``, no collective), or on the rows as they are for one device."""
-    static = (norm, soft, options)
+    static = (norm, model, options)
     if len(devices) == 1:
         return _solve_rows(grasp, valid, *static)
     from jaxgws.solver.sharding import _shard_map, batch_mesh
@@ -278,10 +293,12 @@ def _padding(size: int, parts: int) -> tuple[np.ndarray | None, np.ndarray, np.n
 
 # Jitted so that an eager grad or vmap compiles the solver as one program (under a caller's jit
 # it is inlined): run op by op, its loops would compile and dispatch one by one.
-_inlined = jax.jit(_on_devices, static_argnames=("norm", "soft", "options", "devices"))
+_inlined = jax.jit(_on_devices, static_argnames=("norm", "model", "options", "devices"))
 
 
-def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, devices: tuple):
+def _solve_traced(
+    grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions, devices: tuple
+):
     """``(q, u, closure)`` of a flat batch under ``jit``/``grad``/``vmap``: the solver program
     inlined into the caller's, under ``stop_gradient``, and ``h(u*)`` re-evaluated differentiably."""
     size = grasp.mu.shape[0]
@@ -294,7 +311,7 @@ def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, d
     # The barrier keeps the caller's operations on the inputs out of the solver's fusions and
     # the padding mask from being folded in, so that the program computes what it does eagerly.
     solve, valid = jax.lax.optimization_barrier((solve, jnp.asarray(valid)))
-    u = _inlined(solve, valid, norm, soft, options, devices)
+    u = _inlined(solve, valid, norm, model, options, devices)
     if held is not None:
         u = u[held]
     if len(devices) > 1:  # the value and its gradient along the batch too, not on every device
@@ -302,7 +319,7 @@ def _solve_traced(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, d
 
         rows = jax.sharding.NamedSharding(batch_mesh(devices), jax.sharding.PartitionSpec(AXIS))
         grasp, u = jax.lax.with_sharding_constraint((grasp, u), rows)
-    return jax.vmap(lambda g, u: _finish_one(g, u, norm, soft, options))(grasp, u)
+    return jax.vmap(lambda g, u: _finish_one(g, u, norm, model, options))(grasp, u)
 
 
 class _Engine:
@@ -313,17 +330,17 @@ class _Engine:
     skip all but the seeds, and a short last chunk (the CLI's) compiles nothing.
     """
 
-    def __init__(self, norm: str, soft: bool, options: SolverOptions, devices: tuple):
-        self.norm, self.soft, self.options, self.devices = norm, soft, options, devices
+    def __init__(self, norm: Norm, model: ContactModel, options: SolverOptions, devices: tuple):
+        self.norm, self.model, self.options, self.devices = norm, model, options, devices
         self.sizes: set[int] = set()  # padded batch sizes compiled (or being compiled)
         self.executables: dict = {}
 
         def program(valid: jax.Array, *leaves: jax.Array):
             grasp = Grasp(*leaves)
-            u = _on_devices(grasp, valid, norm, soft, options, devices)
-            c, B = jax.vmap(lambda g: contact_matrices(g, soft=soft))(grasp)
+            u = _on_devices(grasp, valid, norm, model, options, devices)
+            c, B = jax.vmap(lambda g: contact_matrices(g, model))(grasp)
             q = jax.vmap(
-                lambda u, c, B: _above_rounding(combine(matrix_values(u, c, B), norm), u, c, B)
+                lambda u, c, B: _above_rounding(norm.combine(matrix_values(u, c, B)), u, c, B)
             )(u, c, B)
             closure = q > options.force_closure_tol
             return jnp.where(closure, q, 0.0), u, closure
@@ -378,8 +395,8 @@ class _Engine:
 
 
 @functools.lru_cache(maxsize=32)
-def _engine(norm: str, soft: bool, options: SolverOptions, devices: tuple) -> _Engine:
-    return _Engine(norm, soft, options, devices)
+def _engine(norm: Norm, model: ContactModel, options: SolverOptions, devices: tuple) -> _Engine:
+    return _Engine(norm, model, options, devices)
 
 
 def _device_list(devices) -> tuple:
@@ -395,10 +412,12 @@ def _is_traced(grasp: Grasp) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(grasp))
 
 
-def _solve_flat(grasp: Grasp, norm: str, soft: bool, options: SolverOptions, devices: tuple):
+def _solve_flat(
+    grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions, devices: tuple
+):
     """``(q, u, closure)`` of a flat batch: the solver program compiled for the batch size, or,
     for traced inputs (``grad``, ``jit``, ``vmap``), the same program inlined into the caller's."""
     if _is_traced(grasp):
-        return _solve_traced(grasp, norm, soft, options, devices)
-    q, u, closure = _engine(norm, soft, options, devices)(grasp)
+        return _solve_traced(grasp, norm, model, options, devices)
+    q, u, closure = _engine(norm, model, options, devices)(grasp)
     return jnp.asarray(q), jnp.asarray(u), jnp.asarray(closure)

@@ -22,13 +22,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxgws.grasp import Grasp, tangent_frame
-
-
-def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
-    """Euclidean norm with a zero (sub)gradient at 0 instead of NaN (double-``where``)."""
-    sq = jnp.sum(x * x, axis=axis)
-    ok = sq > 0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+from jaxgws.solver.norms import HARD, LINF, ContactModel, Norm, as_norm
+from jaxgws.solver.numerics import safe_norm
 
 
 def lever_arms(grasp: Grasp) -> jax.Array:
@@ -49,23 +44,19 @@ def contact_parts(u: jax.Array, grasp: Grasp) -> tuple[jax.Array, jax.Array, jax
     return vn, vt, twist
 
 
-def contact_matrices(grasp: Grasp, *, soft: bool = False) -> tuple[jax.Array, jax.Array]:
+def contact_matrices(grasp: Grasp, model: ContactModel = HARD) -> tuple[jax.Array, jax.Array]:
     """The linear maps behind the contact values: ``a_i(u) = c_i . u + ||B_i u||``.
 
     ``c_i = (n_i, lam r_i x n_i)`` is the wrench of a unit normal force; the rows of ``B_i`` are the
     wrenches of the tangential forces ``mu t_1``, ``mu t_2`` (and, for soft fingers, of the torsional
     moment ``gamma n_i``). Returns ``c``: ``(n, 6)`` and ``B``: ``(n, m, 6)`` with ``m = 2`` (hard) or
-    ``3`` (soft). Built once per grasp, so that the solver's inner loop is two small matmuls.
+    ``3`` (soft, ``model``). Built once per grasp: the solver's inner loop is two small products.
     """
     arms = lever_arms(grasp)
     normals = grasp.normals
     t1, t2 = jax.vmap(tangent_frame)(normals)
     c = jnp.concatenate([normals, jnp.cross(arms, normals)], axis=-1)
-    rows = [grasp.mu * jnp.concatenate([t, jnp.cross(arms, t)], axis=-1) for t in (t1, t2)]
-    if soft:
-        zeros = jnp.zeros_like(normals)
-        rows.append(grasp.torsion * grasp.torque_scale * jnp.concatenate([zeros, normals], axis=-1))
-    return c, jnp.stack(rows, axis=1)
+    return c, jnp.stack(model.tangential_rows(grasp, arms, t1, t2), axis=1)
 
 
 def matrix_values(u: jax.Array, c: jax.Array, B: jax.Array) -> jax.Array:
@@ -82,20 +73,14 @@ def contact_values(u: jax.Array, grasp: Grasp) -> jax.Array:
     return vn + safe_norm(tangential)
 
 
-def combine(values: jax.Array, norm: str) -> jax.Array:
-    """Support of the whole grasp from the ``(n,)`` contact values: sum (L-inf) or max (L1)."""
-    clipped = jnp.maximum(values, 0.0)
-    if norm == "linf":
-        return jnp.sum(clipped)
-    return jnp.max(clipped)
-
-
-def support_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array:
+def support_value(u: jax.Array, grasp: Grasp, norm: str | Norm = LINF) -> jax.Array:
     """Scalar support function ``h(u)`` of the grasp wrench space (``u`` need not be unit)."""
-    return combine(contact_values(u, grasp), norm)
+    return as_norm(norm).combine(contact_values(u, grasp))
 
 
-def support_forces(u: jax.Array, grasp: Grasp, norm: str = "linf") -> tuple[jax.Array, jax.Array]:
+def support_forces(
+    u: jax.Array, grasp: Grasp, norm: str | Norm = LINF
+) -> tuple[jax.Array, jax.Array]:
     """Contact forces ``(n, 3)`` and torsional moments ``(n,)`` of a support point in direction u.
 
     Each active contact pushes with unit normal force on its cone's base circle toward the tangential
@@ -108,12 +93,7 @@ def support_forces(u: jax.Array, grasp: Grasp, norm: str = "linf") -> tuple[jax.
     direction = jnp.where(
         size[:, None] > 0, tangential / jnp.where(size > 0, size, 1.0)[:, None], 0.0
     )
-    a = vn + size
-    if norm == "linf":
-        active = a > 0
-    else:
-        active = (jnp.arange(a.shape[0]) == jnp.argmax(a)) & (a > 0)
-    scale = active.astype(u.dtype)
+    scale = as_norm(norm).active(vn + size).astype(u.dtype)
     forces = scale[:, None] * (grasp.normals + grasp.mu * direction[:, :3])
     safe_torsion = jnp.where(grasp.torsion > 0, grasp.torsion, 1.0)
     moments = scale * jnp.where(grasp.torsion > 0, safe_torsion * direction[:, 3], 0.0)

@@ -8,12 +8,10 @@ CPU defaults are tuned for large arrays and cost the solver a factor of three in
 * ``xla_cpu_experimental_ynn_fusion_type=""``: keeps elementwise fusions in XLA's own emitters
   instead of YNNPACK calls, which pay a per-call overhead on arrays this small.
 * ``xla_cpu_use_fusion_emitters=False``: the older loop emitters compile the solver's programs
-  in about two thirds of the time, with no measured loss of speed.
+  faster, at the same speed.
 
-Measured on 128 power-drill grasps (one CPU device, float64): the descent stage ran in 52 ms with
-these options against 166 ms without, the whole refinement in 165-180 ms against 260-290 ms,
-and results agree to 1e-13. The options are passed per program (``jax.jit(compiler_options=...)``),
-so the rest of a user's process keeps XLA's defaults. Option names change between jaxlib
+(Figures: ``benchmarks/results/design_measurements.md``.) The options are passed per program
+(``jax.jit(compiler_options=...)``), so the rest of a user's process keeps XLA's defaults. Option names change between jaxlib
 releases; each one is tried once on a trivial program and dropped if this jaxlib rejects it.
 """
 
