@@ -9,6 +9,7 @@ from scipy.optimize import nnls
 
 from jaxgws.grasp import make_grasp
 from jaxgws.reference import certified_q, certified_solve
+from jaxgws.solver.norms import LINF
 from jaxgws.solver.support import contact_values, support_value
 from jaxgws.synthesis.surrogate import (
     _signed_kernel,
@@ -152,10 +153,10 @@ def test_vmap_matches_loop(banana):
     z0 = jax.vmap(lambda k: random_starts(k, 8, jnp.float64))(
         jax.random.split(jax.random.PRNGKey(0), 3)
     )
-    batched = _signed_kernel(g, z0, "linf", 40)
+    batched = _signed_kernel(g, z0, LINF, 40)
     for i in range(3):
         gi = jax.tree_util.tree_map(lambda x, i=i: x[i : i + 1], g)
-        one = _signed_kernel(gi, z0[i : i + 1], "linf", 40)
+        one = _signed_kernel(gi, z0[i : i + 1], LINF, 40)
         np.testing.assert_allclose(float(one.value[0]), float(batched.value[i]), rtol=1e-12)
 
 

@@ -155,10 +155,12 @@ def test_restart_clones_the_best_grasps(sphere):
     import jax.numpy as jnp
     import optax
 
+    from jaxgws.solver.norms import LINF
     from jaxgws.synthesis import loop as syn
+    from jaxgws.synthesis.driver import _surface_cache
     from jaxgws.synthesis.surrogate import init_track, random_starts
 
-    surf = syn._surface_cache(sphere)
+    surf = _surface_cache(sphere)
     start = optimize(sphere, 3, batch=BATCH, steps=1, seed=4, exact=False, **LIGHT)
     contacts, faces = jnp.asarray(start.contacts), jnp.asarray(start.faces, jnp.int32)
     opt = optax.adam(1.0)
@@ -170,7 +172,7 @@ def test_restart_clones_the_best_grasps(sphere):
     keys = jax.random.split(jax.random.PRNGKey(0), BATCH)
     track = jax.vmap(init_track)(jax.vmap(lambda k: random_starts(k, 4, jnp.float64))(keys))
     state = syn._State(contacts, faces, opt_state, track, jax.random.PRNGKey(1), jnp.asarray(7))
-    cfg = syn._Config("linf", "smooth", 4, 0.02, 0.02, 2.0, "none", 3, 5, 8, 40, 0)
+    cfg = syn._Config(LINF, "smooth", 4, 0.02, 0.02, 2.0, "none", 3, 5, 8, 40, 0)
     zero = jnp.zeros(())
     prm = syn._Params(jnp.asarray(sphere.com), zero + 0.3, zero + 1.0, zero, jnp.zeros(3), zero,
                       surf.edge, zero + 0.01)  # fmt: skip

@@ -50,9 +50,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import optax
 
-from jaxgws.grasp import NORMS, ArrayLike, Grasp, check_option, make_grasp
-from jaxgws.solver.support import combine, contact_values
+from jaxgws.grasp import ArrayLike, Grasp, make_grasp
+from jaxgws.solver.norms import LINF, Norm, as_norm
+from jaxgws.solver.numerics import torque_preconditioner, unit
+from jaxgws.solver.support import contact_values, lever_arms
 
 
 class SignedQuality(NamedTuple):
@@ -72,10 +75,10 @@ class SignedQuality(NamedTuple):
     force_closure: jax.Array
 
 
-def surrogate_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array:
+def surrogate_value(u: jax.Array, grasp: Grasp, norm: Norm = LINF) -> jax.Array:
     """``s(u) = h(u) + min(0, max_i a_i(u))`` for one grasp and one direction ``u`` ``(6,)``."""
     a = contact_values(u, grasp)
-    return combine(a, norm) + jnp.minimum(0.0, jnp.max(a))
+    return norm.combine(a) + jnp.minimum(0.0, jnp.max(a))
 
 
 def _project_simplex(x: jax.Array) -> jax.Array:
@@ -132,7 +135,7 @@ def hull_weights(points: jax.Array, iters: int = 200) -> jax.Array:
     return w
 
 
-def envelope_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array:
+def envelope_value(u: jax.Array, grasp: Grasp, norm: Norm = LINF) -> jax.Array:
     """``s(u)`` at a (fixed) minimiser ``u``, with the envelope-theorem gradient w.r.t. the grasp.
 
     The value is :func:`surrogate_value`. Where ``max_i a_i(u) <= 1e-12`` (outside force closure,
@@ -142,13 +145,13 @@ def envelope_value(u: jax.Array, grasp: Grasp, norm: str = "linf") -> jax.Array:
     ``max_i a_i`` would pick one of them. Inside force closure it is the gradient of ``h(u)``.
     """
     a = contact_values(u, grasp)
-    value = combine(a, norm) + jnp.minimum(0.0, jnp.max(a))
+    value = norm.combine(a) + jnp.minimum(0.0, jnp.max(a))
     pts = jax.lax.stop_gradient(support_points(u, grasp))
     w = jax.lax.stop_gradient(hull_weights(pts))
     # On the boundary of force closure (h(u) = 0 up to rounding) the hull weights are the right
     # first-order information too: use them there as well.
     outside = jax.lax.stop_gradient(jnp.max(a) <= 1e-12)
-    smooth = jnp.where(outside, jnp.sum(w * a), combine(a, norm))
+    smooth = jnp.where(outside, jnp.sum(w * a), norm.combine(a))
     return jax.lax.stop_gradient(value) + smooth - jax.lax.stop_gradient(smooth)
 
 
@@ -163,110 +166,110 @@ def _smooth_values(u: jax.Array, grasp: Grasp, width: jax.Array) -> jax.Array:
     return vn + jnp.sqrt(sq + width**2) - width
 
 
-def _smooth_surrogate(u: jax.Array, grasp: Grasp, norm: str, width: jax.Array) -> jax.Array:
+def _smooth_surrogate(u: jax.Array, grasp: Grasp, norm: Norm, width: jax.Array) -> jax.Array:
     """Smoothed ``s``: softplus hinges and a log-sum-exp max, all of width ``width``."""
     a = _smooth_values(u, grasp, width)
     soft_max = width * jax.nn.logsumexp(a / width)
-    if norm == "linf":
-        h = jnp.sum(width * jax.nn.softplus(a / width))
-    else:
-        h = width * jax.nn.softplus(soft_max / width)
-    return h + jnp.minimum(0.0, soft_max)
-
-
-def _unit(x: jax.Array) -> jax.Array:
-    sq = jnp.sum(x * x, axis=-1, keepdims=True)
-    ok = sq > 0
-    return jnp.where(
-        ok, x / jnp.sqrt(jnp.where(ok, sq, 1.0)), jnp.zeros_like(x).at[..., 0].set(1.0)
-    )
+    return norm.surrogate_smooth(a, width, soft_max) + jnp.minimum(0.0, soft_max)
 
 
 def torque_weight(grasp: Grasp) -> jax.Array:
-    """Torque preconditioner ``tau = 1 / (lam * rms |p_i - com|)`` of one grasp."""
-    r = grasp.contacts - grasp.com
-    rms = jnp.sqrt(jnp.mean(jnp.sum(r * r, axis=-1)))
-    scale = grasp.torque_scale * rms
-    ok = scale > 1e-12
-    return jnp.where(ok, 1.0 / jnp.where(ok, scale, 1.0), 1.0)
+    """``(6,)`` preconditioner ``s`` of one grasp: directions are ``u = normalise(s * z)``."""
+    return torque_preconditioner(lever_arms(grasp))
 
 
-def to_direction(z: jax.Array, tau: jax.Array) -> jax.Array:
-    """Unit direction ``u = normalise(z_f, tau z_t)`` from preconditioned coordinates ``z``."""
-    return _unit(jnp.concatenate([z[..., :3], tau * z[..., 3:]], axis=-1))
+def to_direction(z: jax.Array, scale: jax.Array) -> jax.Array:
+    """Unit direction ``u = normalise(s * z)`` from preconditioned coordinates ``z``."""
+    return unit(scale * z)
 
 
-def from_direction(u: jax.Array, tau: jax.Array) -> jax.Array:
-    """Inverse of :func:`to_direction` (up to scale): ``z = normalise(u_f, u_t / tau)``."""
-    return _unit(jnp.concatenate([u[..., :3], u[..., 3:] / tau], axis=-1))
+def from_direction(u: jax.Array, scale: jax.Array) -> jax.Array:
+    """Inverse of :func:`to_direction` (up to scale): ``z = normalise(u / s)``."""
+    return unit(u / scale)
+
+
+def _adam() -> optax.GradientTransformation:
+    """Adam's scaling of the tangential gradients (the step length is applied by the caller)."""
+    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-12)
+
+
+class DescentSettings(NamedTuple):
+    """Static settings of :func:`descend`.
+
+    Attributes:
+      iters: Adam steps per start.
+      lr, lr_final: step length, decaying geometrically from ``lr`` to ``lr_final``.
+      smoothing, smoothing_final: width of the smoothing relative to ``|s|``, decaying the same way.
+    """
+
+    iters: int = 300
+    lr: float = 0.1
+    lr_final: float = 1e-4
+    smoothing: float = 0.3
+    smoothing_final: float = 1e-4
+
+
+def _tangent_gradient(smooth, zk: jax.Array, width: jax.Array) -> jax.Array:
+    """Gradient of ``smooth`` at the unit ``zk`` ``(6,)``, projected on the sphere's tangent."""
+    g = jax.grad(smooth)(zk, width)
+    return g - (g @ zk) * zk
+
+
+class _Path(NamedTuple):
+    """State of :func:`descend`'s starts (``K`` of them).
+
+    Attributes:
+      z: ``(K, 6)`` current unit points; ``value``: ``(K,)`` their exact ``s``.
+      adam: Adam's moments ``(K, 6)`` and step count.
+      best_z, best_value: ``(K, 6)``, ``(K,)`` the best point of each path so far.
+    """
+
+    z: jax.Array
+    value: jax.Array
+    adam: optax.ScaleByAdamState
+    best_z: jax.Array
+    best_value: jax.Array
 
 
 def descend(
-    z: jax.Array,
-    grasp: Grasp,
-    *,
-    norm: str = "linf",
-    iters: int = 300,
-    lr: float = 0.1,
-    lr_final: float = 1e-4,
-    smoothing: float = 0.3,
-    smoothing_final: float = 1e-4,
+    z: jax.Array, grasp: Grasp, *, norm: Norm = LINF, settings: DescentSettings | None = None
 ) -> tuple[jax.Array, jax.Array]:
     """Multistart smoothed descent of ``s`` over unit directions for ONE grasp (no gradient out).
 
-    Each start ``z_k`` (preconditioned coordinates, see :func:`to_direction`) takes Adam steps
-    on the unit sphere along the tangential gradient of the smoothed surrogate, whose width follows
-    the current value (``w |s|``, ``w`` decaying geometrically from ``smoothing`` to
-    ``smoothing_final``: continuation toward the kinks), with a learning rate decaying
-    geometrically from ``lr`` to ``lr_final``. The best point of each path, by the exact
-    ``s``, is returned.
-
-    Args:
-      z: ``(K, 6)`` starts.
-
-    Returns:
-      ``(z (K, 6), values (K,))``: the best point of each start and its exact ``s``.
+    Each start ``z_k`` ``(K, 6)`` (preconditioned coordinates, see :func:`to_direction`) takes Adam
+    steps on the unit sphere along the tangential gradient of the smoothed surrogate, whose width
+    follows the current value (continuation toward the kinks). Returns the best point of each
+    path ``(K, 6)`` and its exact ``s`` ``(K,)``.
     """
     grasp = jax.tree_util.tree_map(jax.lax.stop_gradient, grasp)
-    tau = torque_weight(grasp)
-    dtype = z.dtype
-    decay = (lr_final / lr) ** (1.0 / max(iters - 1, 1))
-    sdecay = (smoothing_final / smoothing) ** (1.0 / max(iters - 1, 1))
-    b1, b2, eps = 0.9, 0.999, 1e-12
+    scale, o = torque_weight(grasp), DescentSettings() if settings is None else settings
+    last = max(o.iters - 1, 1)
+    decay, sdecay = (
+        (o.lr_final / o.lr) ** (1.0 / last),
+        (o.smoothing_final / o.smoothing) ** (1 / last),
+    )
 
     def exact(zk: jax.Array) -> jax.Array:
-        return surrogate_value(to_direction(zk, tau), grasp, norm)
+        return surrogate_value(to_direction(zk, scale), grasp, norm)
 
     def smooth(zk: jax.Array, width: jax.Array) -> jax.Array:
-        return _smooth_surrogate(to_direction(zk, tau), grasp, norm, width)
+        return _smooth_surrogate(to_direction(zk, scale), grasp, norm, width)
 
-    def step_one(state: tuple[jax.Array, ...], t: jax.Array) -> tuple[jax.Array, ...]:
-        zk, m, v, fk, best_z, best_f = state
-        width = smoothing * sdecay**t * jnp.abs(fk) + 1e-12
-        g = jax.grad(smooth)(zk, width)
-        g = g - (g @ zk) * zk
-        m = b1 * m + (1 - b1) * g
-        v = b2 * v + (1 - b2) * g * g
-        mh = m / (1 - b1 ** (t + 1))
-        vh = v / (1 - b2 ** (t + 1))
-        rate = lr * decay**t
-        zk = _unit(zk - rate * mh / (jnp.sqrt(vh) + eps))
-        fk = exact(zk)
-        better = fk < best_f
-        best_z = jnp.where(better, zk, best_z)
-        best_f = jnp.where(better, fk, best_f)
-        return zk, m, v, fk, best_z, best_f
+    def step(path: _Path, t: jax.Array) -> tuple[_Path, None]:
+        width = o.smoothing * sdecay**t * jnp.abs(path.value) + 1e-12
+        g = jax.vmap(lambda zk, w: _tangent_gradient(smooth, zk, w))(path.z, width)
+        update, adam = _adam().update(g, path.adam)
+        z = unit(path.z - o.lr * decay**t * update)
+        value = jax.vmap(exact)(z)
+        better = value < path.best_value
+        best_z = jnp.where(better[:, None], z, path.best_z)
+        return _Path(z, value, adam, best_z, jnp.where(better, value, path.best_value)), None
 
-    z = _unit(jax.lax.stop_gradient(z))
+    z = unit(jax.lax.stop_gradient(z))
     f0 = jax.vmap(exact)(z)
-    zeros = jnp.zeros_like(z)
-    state = (z, zeros, zeros, f0, z, f0)
-
-    def body(carry: tuple[jax.Array, ...], t: jax.Array) -> tuple[tuple[jax.Array, ...], None]:
-        return jax.vmap(step_one, in_axes=(0, None))(carry, t), None
-
-    state, _ = jax.lax.scan(body, state, jnp.arange(iters, dtype=dtype))
-    return state[4], state[5]
+    path = _Path(z, f0, _adam().init(z), z, f0)
+    path, _ = jax.lax.scan(step, path, jnp.arange(o.iters, dtype=z.dtype))
+    return path.best_z, path.best_value
 
 
 class TrackState(NamedTuple):
@@ -274,30 +277,33 @@ class TrackState(NamedTuple):
 
     Attributes:
       z: ``(K, 6)`` unit preconditioned directions (see :func:`to_direction`).
-      m, v: ``(K, 6)`` Adam moments of each direction.
+      adam: Adam's moments ``mu``, ``nu`` ``(K, 6)`` of each direction and its step ``count``.
       eta: ``(K,)`` step length of each direction (grows by 1.2 on success, halves on failure).
-      count: ``()`` Adam steps taken so far.
     """
 
     z: jax.Array
-    m: jax.Array
-    v: jax.Array
+    adam: optax.ScaleByAdamState
     eta: jax.Array
-    count: jax.Array
+
+    def replace_rows(self, rows: jax.Array, z: jax.Array, keep: jax.Array, eta: float):
+        """The state with rows ``rows`` ``(K,)`` of itself, directions ``z`` ``(K, 6)``, and
+        fresh moments and step length ``eta`` where ``keep`` ``(K,)`` is false."""
+        moments = (jnp.where(keep[:, None], x[rows], 0.0) for x in (self.adam.mu, self.adam.nu))
+        adam = self.adam._replace(mu=next(moments), nu=next(moments))
+        return TrackState(z, adam, jnp.where(keep, self.eta[rows], eta))
 
 
 def init_track(z: jax.Array, eta: float = 0.02) -> TrackState:
     """Tracking state with fresh Adam moments at the ``(K, 6)`` directions ``z``."""
-    z = _unit(z)
-    zeros = jnp.zeros_like(z)
-    return TrackState(z, zeros, zeros, jnp.full(z.shape[:1], eta, z.dtype), jnp.zeros((), z.dtype))
+    z = unit(z)
+    return TrackState(z, _adam().init(z), jnp.full(z.shape[:1], eta, z.dtype))
 
 
 def track(
     state: TrackState,
     grasp: Grasp,
     *,
-    norm: str = "linf",
+    norm: Norm = LINF,
     iters: int = 4,
     lr: float = 0.02,
     smoothing: float = 0.02,
@@ -314,33 +320,24 @@ def track(
       ``(state, values (K,))`` with the exact ``s`` of each direction after the steps.
     """
     grasp = jax.tree_util.tree_map(jax.lax.stop_gradient, grasp)
-    tau = torque_weight(grasp)
-    b1, b2, eps = 0.9, 0.999, 1e-12
+    scale = torque_weight(grasp)
 
     def exact(zk: jax.Array) -> jax.Array:
-        return surrogate_value(to_direction(zk, tau), grasp, norm)
+        return surrogate_value(to_direction(zk, scale), grasp, norm)
 
     def smooth(zk: jax.Array, width: jax.Array) -> jax.Array:
-        return _smooth_surrogate(to_direction(zk, tau), grasp, norm, width)
-
-    def one(zk, m, v, ek, t):
-        fk = exact(zk)
-        width = smoothing * jnp.abs(fk) + 1e-12
-        g = jax.grad(smooth)(zk, width)
-        g = g - (g @ zk) * zk
-        m = b1 * m + (1 - b1) * g
-        v = b2 * v + (1 - b2) * g * g
-        mh = m / (1 - b1 ** (t + 1))
-        vh = v / (1 - b2 ** (t + 1))
-        trial = _unit(zk - ek * mh / (jnp.sqrt(vh) + eps))
-        better = exact(trial) < fk
-        zk = jnp.where(better, trial, zk)
-        ek = jnp.where(better, jnp.minimum(1.2 * ek, lr), jnp.maximum(0.5 * ek, 1e-6))
-        return zk, m, v, ek
+        return _smooth_surrogate(to_direction(zk, scale), grasp, norm, width)
 
     def body(s: TrackState, _: None) -> tuple[TrackState, None]:
-        z, m, v, eta = jax.vmap(one, in_axes=(0, 0, 0, 0, None))(s.z, s.m, s.v, s.eta, s.count)
-        return TrackState(z, m, v, eta, s.count + 1), None
+        value = jax.vmap(exact)(s.z)
+        width = smoothing * jnp.abs(value) + 1e-12
+        g = jax.vmap(lambda zk, w: _tangent_gradient(smooth, zk, w))(s.z, width)
+        update, adam = _adam().update(g, s.adam)
+        trial = unit(s.z - s.eta[:, None] * update)
+        better = jax.vmap(exact)(trial) < value
+        z = jnp.where(better[:, None], trial, s.z)
+        eta = jnp.where(better, jnp.minimum(1.2 * s.eta, lr), jnp.maximum(0.5 * s.eta, 1e-6))
+        return TrackState(z, adam, eta), None
 
     state = jax.tree_util.tree_map(jax.lax.stop_gradient, state)
     state, _ = jax.lax.scan(body, state, None, length=iters)
@@ -349,7 +346,7 @@ def track(
 
 def random_starts(key: jax.Array, count: int, dtype: jnp.dtype = jnp.float32) -> jax.Array:
     """``(count, 6)`` uniformly random unit vectors (preconditioned coordinates)."""
-    return _unit(jax.random.normal(key, (count, 6), dtype=dtype))
+    return unit(jax.random.normal(key, (count, 6), dtype=dtype))
 
 
 def signed_quality(
@@ -358,7 +355,7 @@ def signed_quality(
     com: ArrayLike,
     *,
     mu: ArrayLike,
-    norm: str = "linf",
+    norm: str | Norm = LINF,
     torque_scale: ArrayLike = 1.0,
     starts: int = 32,
     iters: int = 300,
@@ -377,7 +374,7 @@ def signed_quality(
     Returns:
       :class:`SignedQuality`. ``jax.grad`` of ``value`` is the Danskin gradient ``ds(u*)/dp``.
     """
-    norm = check_option("norm", norm, NORMS)
+    norm = as_norm(norm)
     if int(starts) < 1 or int(iters) < 0:
         raise ValueError(f"starts must be >= 1 and iters >= 0, got {starts}, {iters}")
     g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale)
@@ -391,15 +388,15 @@ def signed_quality(
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
 
 
-def _signed_one(grasp: Grasp, z0: jax.Array, norm: str, iters: int):
-    z, values = descend(z0, grasp, norm=norm, iters=iters)
-    tau = jax.lax.stop_gradient(torque_weight(grasp))
-    dirs = to_direction(z, tau)
+def _signed_one(grasp: Grasp, z0: jax.Array, norm: Norm, iters: int):
+    z, values = descend(z0, grasp, norm=norm, settings=DescentSettings(iters=iters))
+    scale = jax.lax.stop_gradient(torque_weight(grasp))
+    dirs = to_direction(z, scale)
     best = jax.lax.stop_gradient(dirs[jnp.argmin(values)])
     value = envelope_value(best, grasp, norm)
     return SignedQuality(value, best, dirs, value > 0)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
-def _signed_kernel(grasp: Grasp, z0: jax.Array, norm: str, iters: int):
+def _signed_kernel(grasp: Grasp, z0: jax.Array, norm: Norm, iters: int):
     return jax.vmap(_signed_one, in_axes=(0, 0, None, None))(grasp, z0, norm, iters)
