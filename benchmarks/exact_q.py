@@ -28,7 +28,7 @@ Per object:
   results to the eager ones (``--no-jit`` skips them).
 - ``--device``: the JAX platform (``cpu``, ``gpu``, ...; default JAX's); the references run on CPU.
 - per-grasp time ratios (exact solver on the FC-only batch): certified (median over the accuracy grasps) and Qhull-8 L-inf
-  (``reference.qhull_q``, median over ``--qhull-grasps`` of the accuracy grasps) against the exact
+  (``jaxgws.paper.qhull.qhull_q``, median over ``--qhull-grasps`` of the accuracy grasps) against the exact
   solver's batched per-grasp time.
 - ``--float32``: the same accuracy grasps and throughput batch in float32.
 
@@ -61,6 +61,7 @@ import numpy as np  # noqa: E402
 import jaxgws  # noqa: E402
 from jaxgws import ferrari_canny, reference  # noqa: E402
 from jaxgws.mesh import load_mesh  # noqa: E402
+from jaxgws.paper import qhull  # noqa: E402
 from jaxgws.sampling import sample_grasps  # noqa: E402
 from jaxgws.solver.xla_options import options_for  # noqa: E402
 
@@ -206,9 +207,7 @@ def _certify_one(contacts, normals, com):
 def _qhull_one(contacts, normals, com):
     """Worker: (Qhull-8 L-inf Q, seconds) for one grasp."""
     t0 = time.perf_counter()
-    q = reference.qhull_q(
-        contacts, normals, com, mu=MU, m=8, norm="linf", torque_scale=TORQUE_SCALE
-    )
+    q = qhull.qhull_q(contacts, normals, com, mu=MU, m=8, norm="linf", torque_scale=TORQUE_SCALE)
     return float(q), time.perf_counter() - t0
 
 

@@ -8,7 +8,7 @@ normals, the centre of mass = the centroid of a dense uniform surface point clou
 of the same mesh, and a grasp is kept when the exact Q (``jaxgws.quality.ferrari_canny``) is > 0.
 
 Rows: Proposed (CBF, ``jaxgws.cbf.q_distance``), Qhull-m for m in 5, 8, 9, 10, 13, 15, 17
-(``jaxgws.reference.qhull_q``; a row whose estimated run time exceeds ``--budget`` seconds is
+(``jaxgws.paper.qhull.qhull_q``; a row whose estimated run time exceeds ``--budget`` seconds is
 skipped and marked so), Exact. Columns: Q min/max, time per grasp (mean, SD; each grasp solved
 alone after a warm-up call, so JAX compile time is excluded and reported separately), and against
 the exact Q: Spearman rank correlation, median relative error, and whether the method's best grasp
@@ -33,8 +33,8 @@ import trimesh
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxgws import ferrari_canny, reference  # noqa: E402
-from jaxgws.paper import cbf  # noqa: E402
+from jaxgws import ferrari_canny  # noqa: E402
+from jaxgws.paper import cbf, qhull  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 YCB = ROOT / "jaxgws" / "data" / "ycb"
@@ -191,7 +191,7 @@ def run_object(obj, name, n, table, args, rng, lines):
                 rows.append((f"Qhull-{m}", None, None, note))
                 continue
         t0 = time.perf_counter()
-        reference.qhull_q(contacts[0], normals[0], com, mu=MU, m=m)
+        qhull.qhull_q(contacts[0], normals[0], com, mu=MU, m=m)
         one = time.perf_counter() - t0
         if one * args.grasps > args.budget:
             note = f"skipped: estimated {one * args.grasps:.0f} s > budget {args.budget:.0f} s"
@@ -200,7 +200,7 @@ def run_object(obj, name, n, table, args, rng, lines):
             continue
 
         def qh(c, nv, m=m):
-            return reference.qhull_q(c, nv, com, mu=MU, m=m)
+            return qhull.qhull_q(c, nv, com, mu=MU, m=m)
 
         vals, times, _ = time_each(qh, contacts, normals)
         per_grasp, points = float(np.mean(times)), new_points

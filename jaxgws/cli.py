@@ -281,12 +281,10 @@ def make_scorer(
             return q, q > 0
 
         return score_cbf
-    from jaxgws import reference
+    from jaxgws.paper import qhull
 
     def score_qhull(c, n, com, mu, size=None):
-        q = np.asarray(
-            reference.qhull_q(c, n, com, mu=mu, m=8, norm=norm, torque_scale=torque_scale)
-        )
+        q = np.asarray(qhull.qhull_q(c, n, com, mu=mu, m=8, norm=norm, torque_scale=torque_scale))
         return q, q > 0
 
     return score_qhull
@@ -295,7 +293,7 @@ def make_scorer(
 def _import_scorer(
     method: str, norm: str, torque_scale: float, contact_model: str = "hard", torsion: float = 0.0
 ):
-    module = {"exact": "jaxgws.solver", "cbf": "jaxgws.paper.cbf", "qhull": "jaxgws.reference"}[
+    module = {"exact": "jaxgws.solver", "cbf": "jaxgws.paper.cbf", "qhull": "jaxgws.paper.qhull"}[
         method
     ]
     try:

@@ -1,14 +1,11 @@
-"""CPU references for the Ferrari–Canny Q (NumPy + SciPy only, one grasp at a time).
+"""CPU reference for the Ferrari–Canny Q (NumPy + SciPy only, one grasp at a time).
 
-* :func:`certified_q` / :func:`certified_solve`: the exact Q of the nonlinear-cone wrench space,
-  bracketed by an inner polytope refined from support points (Zheng 2013). Every vertex of the
-  polytope is a support point of the wrench set ``W``, so the polytope lies inside ``W`` and the
-  distance from the origin to its nearest facet is a lower bound on Q; the exact support function
-  ``h(u)`` at that facet's normal is an upper bound. Adding the support point of ``u`` cuts the facet
-  off, and the bracket closes.
-* :func:`qhull_q`: the seed paper's Qhull-m baseline (Section 4.1): every friction cone replaced by
-  an inscribed m-sided pyramid, a convex hull of primitive wrenches, the nearest facet. It
-  underestimates Q.
+:func:`certified_q` / :func:`certified_solve`: the exact Q of the nonlinear-cone wrench space,
+bracketed by an inner polytope refined from support points (Zheng 2013). Every vertex of the
+polytope is a support point of the wrench set ``W``, so the polytope lies inside ``W`` and the
+distance from the origin to its nearest facet is a lower bound on Q; the exact support function
+``h(u)`` at that facet's normal is an upper bound. Adding the support point of ``u`` cuts the facet
+off, and the bracket closes. (The seed paper's Qhull-m baseline is :mod:`jaxgws.paper.qhull`.)
 
 The support function here is written with NumPy, independently of :mod:`jaxgws.support`, so that it
 can serve as a check on it. Conventions (DESIGN.md): inward unit normals ``n_i``, scaled lever arms
@@ -38,28 +35,17 @@ indistinguishable from roundoff and is reported as 0.
 
 from __future__ import annotations
 
-import warnings
 from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from jaxgws.grasp import NORMS, check_option, make_grasp
+from jaxgws.grasp import make_grasp
+from jaxgws.solver.norms import LINF, Norm, as_norm
 
 ArrayLike = Any
 
-__all__ = [
-    "CertifiedQ",
-    "CertifiedSolution",
-    "QhullDegenerateWarning",
-    "certified_q",
-    "certified_solve",
-    "qhull_q",
-]
-
-
-class QhullDegenerateWarning(RuntimeWarning):
-    """Qhull could not build a full-dimensional hull (flat or degenerate input); Q set to 0."""
+__all__ = ["CertifiedQ", "CertifiedSolution", "certified_q", "certified_solve"]
 
 
 class CertifiedQ(NamedTuple):
@@ -105,7 +91,7 @@ class _Contacts(NamedTuple):
     twist: np.ndarray  # (n, 6): (0, lam n_i), wrench of a unit torsional moment
     mu: float
     torsion: float  # gamma
-    norm: str
+    norm: Norm
 
 
 def _skew(r: np.ndarray) -> np.ndarray:
@@ -151,15 +137,7 @@ def _contact_support(u: np.ndarray, c: _Contacts) -> tuple[np.ndarray, np.ndarra
 
 def _support(u: np.ndarray, c: _Contacts) -> tuple[np.ndarray, np.ndarray]:
     """Support values ``h(u)`` ``(k,)`` and support points ``(k, 6)`` for directions ``(k, 6)``."""
-    a, w = _contact_support(u, c)
-    if c.norm == "linf":
-        on = a > 0
-        return np.sum(np.where(on, a, 0.0), axis=1), np.einsum("kn,knj->kj", on.astype(float), w)
-    best = np.argmax(a, axis=1)
-    k = np.arange(a.shape[0])
-    top = a[k, best]
-    point = np.where((top > 0)[:, None], w[k, best], 0.0)
-    return np.maximum(top, 0.0), point
+    return c.norm.reference_support(*_contact_support(u, c))
 
 
 def _initial_directions(rng: np.random.Generator, k: int, torque_weight: float) -> np.ndarray:
@@ -198,7 +176,7 @@ def certified_solve(
     com: ArrayLike,
     *,
     mu: float,
-    norm: str = "linf",
+    norm: str | Norm = LINF,
     torque_scale: float = 1.0,
     torsion: float = 0.0,
     tol: float = 1e-8,
@@ -221,7 +199,7 @@ def certified_solve(
       ``h(u) = 0``, or a flat wrench space) gives ``lower = upper = 0``; one that runs out of steps
       or stalls on Qhull's roundoff keeps its bracket with ``converged=False``.
     """
-    norm = check_option("norm", norm, NORMS)
+    norm = as_norm(norm)
     _check_loop(tol, max_iter)
     g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
     if g.batch_shape != ():
@@ -392,7 +370,7 @@ def certified_q(
     com: ArrayLike,
     *,
     mu: ArrayLike,
-    norm: str = "linf",
+    norm: str | Norm = LINF,
     torque_scale: ArrayLike = 1.0,
     torsion: ArrayLike = 0.0,
     tol: float = 1e-8,
@@ -412,7 +390,7 @@ def certified_q(
       :class:`CertifiedQ` of arrays with the batch shape; ``(0, 0)`` for grasps proved not force
       closure. See :func:`certified_solve` for one grasp with its direction and convergence flag.
     """
-    norm = check_option("norm", norm, NORMS)
+    norm = as_norm(norm)
     _check_loop(tol, max_iter)
     g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale, torsion=torsion)
     batch = g.batch_shape
@@ -424,90 +402,3 @@ def certified_q(
         sol = _solve(_prepare(*args, norm), float(args[4]), tol, max_iter, 0)
         lo[b], hi[b] = sol.lower, sol.upper
     return CertifiedQ(lo.reshape(batch), hi.reshape(batch))
-
-
-# ----------------------------------------------------------------------------------------------
-# Qhull-m baseline.
-
-
-def qhull_q(
-    contacts: ArrayLike,
-    normals: ArrayLike,
-    com: ArrayLike,
-    *,
-    mu: ArrayLike,
-    m: int = 8,
-    norm: str = "linf",
-    torque_scale: ArrayLike = 1.0,
-) -> np.ndarray:
-    """The seed paper's Qhull-m Q for a grasp ``(n, 3)`` or a batch ``(..., n, 3)``.
-
-    Each cone is replaced by the inscribed m-sided pyramid with unit normal force: primitive forces
-    ``n_i + mu (cos(2 pi k / m) t1 + sin(2 pi k / m) t2)``. L-inf: hull of the Minkowski sum of the
-    sets ``{0} U {w_ik}`` (``(m + 1)^n`` points); L1: hull of the union of all ``w_ik`` and 0.
-
-    The L-inf hull is the paper's cost: 729 points for n = 3, m = 8 (about 1 s), 59049 for n = 5
-    (about a minute, with ~1e6 facets).
-
-    Returns:
-      ``B`` array: the smallest facet offset when the origin is strictly inside, else 0. A grasp whose
-      hull Qhull cannot build (flat or degenerate input) gets 0 and a :class:`QhullDegenerateWarning`.
-    """
-    norm = check_option("norm", norm, NORMS)
-    if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 3:
-        raise ValueError(f"m must be an integer >= 3, got {m!r}")
-    g = make_grasp(contacts, normals, com, mu=mu, torque_scale=torque_scale)
-    batch = g.batch_shape
-    flat = [np.asarray(x, dtype=np.float64) for x in g.flatten()]
-    out = np.empty(flat[0].shape[0])
-    for b in range(out.size):
-        out[b] = _qhull_one(
-            flat[0][b], flat[1][b], flat[2][b], flat[3][b], flat[4][b], int(m), norm
-        )
-    return out.reshape(batch)
-
-
-def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit tangents ``(k, 3)`` ``t1, t2`` orthogonal to unit normals ``(k, 3)``."""
-    pick = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    t1 = np.cross(n, pick)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return t1, np.cross(n, t1)
-
-
-def _primitive_wrenches(contacts, normals, com, mu, lam, m) -> np.ndarray:
-    """``(n, m, 6)`` wrenches of the pyramid edges, unit normal force."""
-    t1, t2 = _frame(normals)
-    ang = 2.0 * np.pi * np.arange(m) / m
-    f = (
-        normals[:, None, :]
-        + mu * np.cos(ang)[None, :, None] * t1[:, None, :]
-        + mu * np.sin(ang)[None, :, None] * t2[:, None, :]
-    )
-    arms = lam * (contacts - com)
-    return np.concatenate([f, np.cross(arms[:, None, :], f)], axis=-1)
-
-
-def _qhull_one(contacts, normals, com, mu, lam, m, norm) -> float:
-    prim = _primitive_wrenches(contacts, normals, com, mu, lam, m)
-    n = prim.shape[0]
-    sets = np.concatenate([np.zeros((n, 1, 6)), prim], axis=1)  # (n, m + 1, 6)
-    if norm == "l1":
-        pts = np.concatenate([np.zeros((1, 6)), prim.reshape(-1, 6)])
-    else:
-        pts = sets[0]
-        for i in range(1, n):  # Minkowski sum, all (m + 1)^n combinations
-            pts = (pts[:, None, :] + sets[i][None, :, :]).reshape(-1, 6)
-    try:
-        hull = ConvexHull(pts)
-    except QhullError as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else "QhullError"
-        warnings.warn(
-            f"Qhull could not build the wrench hull ({first}); Q = 0",
-            QhullDegenerateWarning,
-            stacklevel=3,
-        )
-        return 0.0
-    offsets = -hull.equations[:, 6]
-    q = float(np.min(offsets))
-    return q if q > 0 else 0.0

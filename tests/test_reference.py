@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 
 from jaxgws.grasp import make_grasp
+from jaxgws.paper.qhull import QhullDegenerateWarning, qhull_q
 from jaxgws.reference import (
     CertifiedQ,
-    QhullDegenerateWarning,
     _contact_support,
     _prepare,
     _support,
     certified_q,
     certified_solve,
-    qhull_q,
 )
+from jaxgws.solver.norms import LINF, as_norm
 from jaxgws.solver.support import contact_values, support_value
 
 SETS = [
@@ -53,7 +53,7 @@ def _cube(half: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
 def test_support_matches_jax_support(certified_sets, norm, torsion):
     d = certified_sets["035_power_drill_n4_linf_ts1"]
     g = make_grasp(d["contacts"][0], d["normals"][0], d["com"], mu=0.3, torsion=torsion)
-    c = _prepare(*[np.asarray(x, dtype=np.float64) for x in g], norm)
+    c = _prepare(*[np.asarray(x, dtype=np.float64) for x in g], as_norm(norm))
     u = np.random.default_rng(0).standard_normal((16, 6))
     h, points = _support(u, c)
     a, _ = _contact_support(u, c)
@@ -178,7 +178,7 @@ def test_certified_does_not_abort_the_process():
         case = {{k: np.asarray(v) for k, v in {_CRASH!r}.items()}}
         s = certified_solve(case["contacts"], case["normals"], case["com"], mu=0.3, tol=1e-6)
         g = make_grasp(case["contacts"], case["normals"], case["com"], mu=0.3)
-        c = _prepare(*[np.asarray(x, dtype=np.float64) for x in g], "linf")
+        c = _prepare(*[np.asarray(x, dtype=np.float64) for x in g], LINF)
         h = float(_support(np.asarray(s.direction)[None], c)[0][0])
         print(json.dumps(dict(lower=s.lower, upper=s.upper, converged=s.converged, h=h)))
         """
@@ -202,7 +202,7 @@ def test_support_points_stay_in_the_cones_near_a_kink():
     normalisation turned into a normal force ``1 + 3e-8`` at ``|v_t| ~ 1e-10``.
     """
     g = make_grasp(_KINK["contacts"], _KINK["normals"], _KINK["com"], mu=0.3)
-    c = _prepare(*[np.asarray(x, dtype=np.float64) for x in g], "linf")
+    c = _prepare(*[np.asarray(x, dtype=np.float64) for x in g], LINF)
     u0 = np.asarray(_KINK_U)
     rng = np.random.default_rng(0)
     du = rng.standard_normal((200, 6)) * np.logspace(-13, -7, 200)[:, None]

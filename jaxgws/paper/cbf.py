@@ -52,10 +52,8 @@ Known defects (the reason this is a reproduction path, never the default; see DE
   closure score higher: their forces cannot cancel, so d2f ~ eps^2. On the certified banana set of
   ``tests/data`` (15 force-closure, 15 not), 13 of the 15 non-force-closure grasps get a larger
   CBF Q (up to 2.5e-3) than every force-closure grasp (at most 3.3e-5).
-- Measured on 30 random force-closure YCB grasps each (mu = 0.3, lam = 1,
-  ``benchmarks/results/paper_tables.md``): Spearman rank correlation with the exact Q -0.20
-  (banana, 3 contacts), -0.17 (power drill, 4), -0.38 (bleach cleanser, 5); the CBF-best grasp
-  ranked 18th, 26th and 27th of 30 by the exact Q. DESIGN.md reports -0.06 and -0.25 on 40 grasps.
+- It ranks grasps no better than chance against the exact Q (figures in the README and
+  ``benchmarks/results/paper_tables.md``).
 
 Gradients with respect to the contacts, normals and centre of mass use the envelope theorem: the
 four problems are solved under ``stop_gradient`` and their objectives re-evaluated, differentiably,
