@@ -8,13 +8,12 @@ The main entry points::
     grasps = jaxgws.sample_grasps(mesh, 3, 1000, method="antipodal")
     jaxgws.score_dataset(["a.npz", "more/"], "out/", engine="ray")  # many files -> Parquet
 
-Submodules: ``reference`` (CPU certified Q and the Qhull-m baseline), ``cbf`` (the seed paper's
-continuous boundary formulation, for reproduction), ``conic`` (batched SOCP solver), ``synthesis``
-(gradient-based grasp synthesis), ``sharding`` (data parallelism over devices), ``plot``
-(matplotlib helpers); these load on first use. ``xla_options.cpu_options()`` gives the CPU compile
-options the solver's programs use, for a caller's own ``jax.jit`` around it. ``import jaxgws.torch``
-gives the same Q on PyTorch tensors, with torch's autograd (``pip install 'jaxgws[torch]'``;
-nothing else imports torch).
+Packages: ``solver`` (the exact Q), ``paper`` (the seed paper's CBF, conic solver and Qhull-m
+baseline, for reproduction), ``synthesis`` (gradient-based grasp synthesis). Short names load on
+first use: ``reference`` (CPU certified Q), ``cbf``, ``conic``, ``synthesis``, ``surrogate``,
+``sharding`` (data parallelism over devices), ``xla_options`` (``cpu_options()`` for a caller's own
+``jax.jit``), ``plot`` (matplotlib helpers). ``import jaxgws.torch`` gives the same Q on PyTorch
+tensors, with torch's autograd (``pip install 'jaxgws[torch]'``; nothing else imports torch).
 """
 
 import importlib
