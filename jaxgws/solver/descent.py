@@ -19,15 +19,15 @@ Three details matter on real grasps:
   projection) is positive semidefinite, so a Cholesky-sized 6x6 solve replaces the eigendecomposition
   a saddle-free step would need. ``H`` is rank deficient (flat along the cone generators) and its large
   eigenvalues grow like ``1 / delta``; the added ``floor * h`` keeps flat directions to a step of the
-  right size as ``delta -> 0``. Measured on 2,048 YCB grasps, floor 3 found the best basin more often
-  than the saddle-free step with an eigenvalue floor, at about half the cost.
+  right size as ``delta -> 0``; it found the best basin more often than a saddle-free step, at
+  half the cost.
 * The continuation advances one level per step and gives ``backtrack`` levels back after a step
   whose line-search trials all lie clearly above the value. On grasps barely in force closure the
   value falls by orders of magnitude in a few steps and the width with it: a schedule tied to the
   step count left every start stalled at a kink far from the minimiser, its Newton step hundreds
-  of times longer than the distance to the minimiser and every line-search trial higher. On the
-  dev pools (512 force-closure grasps per object and case) that stall put 19 of 4,572 results
-  more than 1% above Q; backing off leaves 2.
+  of times longer than the distance to the minimiser and every line-search trial higher.
+
+(Figures behind these choices: ``benchmarks/results/design_measurements.md``.)
 """
 
 from __future__ import annotations
@@ -128,8 +128,7 @@ def _trials(y, step, u, cu, bu, c, B, scale, width, norm):
 
     The trials are ``(y + t d) / ||y + t d||`` for the steps ``t`` of ``_STEPS``. ``c_i . u`` and
     ``B_i u`` are linear in ``u``, so they follow from their values at ``u = s y`` (``cu``, ``bu``)
-    and at ``s d``: each trial costs O(n m) instead of O(n m 6). Measured on 128 drill grasps: 5%
-    off the descent, the same directions to rounding.
+    and at ``s d``: each trial costs O(n m) instead of O(n m 6).
     """
     steps = _STEPS.astype(y.dtype)
     sd = scale * step

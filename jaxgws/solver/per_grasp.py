@@ -10,12 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgws.grasp import Grasp
-from jaxgws.solver import seeds as starts
 from jaxgws.solver.descent import descend, exact_value
 from jaxgws.solver.norms import ContactModel, Norm
 from jaxgws.solver.numerics import safe_norm, torque_preconditioner, unit
 from jaxgws.solver.options import SolverOptions
 from jaxgws.solver.polish import multipliers, polish_certified
+from jaxgws.solver.seeds import lattice_axes, pair_axes, random_directions, screw, screw_products
 from jaxgws.solver.support import contact_matrices, lever_arms, matrix_values
 
 # A Q within this many units of the dtype's rounding of h's terms is noise, not force closure:
@@ -74,21 +74,21 @@ def seed_directions(
     """
     c, B = contact_matrices(grasp, model)
     arms = lever_arms(grasp)
-    randoms = starts.random_directions(options.random_directions, c.dtype)
-    axes = starts.lattice_axes(options.screw_axes, c.dtype)
+    randoms = random_directions(options.random_directions, c.dtype)
+    axes = lattice_axes(options.screw_axes, c.dtype)
     rows, n = jnp.concatenate([c, B.reshape(-1, 6)]), c.shape[0]
 
     def best_screws(arm: jax.Array) -> jax.Array:
         """The best ``screw_starts`` unit screws about the contact at lever ``arm``."""
-        products, size = starts.screw_products(rows, arm, axes)
+        products, size = screw_products(rows, arm, axes)
         values = products[:, :n] + safe_norm(products[:, n:].reshape(axes.shape[0], n, -1))
         h = jax.vmap(lambda v: norm.combine(v))(values) / size
         picked = _lowest(h, min(options.screw_starts, axes.shape[0]))
-        return unit(jax.vmap(lambda e: starts.screw(e, arm))(axes[picked]))
+        return unit(jax.vmap(lambda e: screw(e, arm))(axes[picked]))
 
     return jnp.concatenate(
         [
-            unit(starts.pair_axes(arms)),
+            unit(pair_axes(arms)),
             jax.vmap(best_screws)(arms).reshape(-1, 6),
             _best(randoms, c, B, norm, options.random_starts),
         ]
@@ -192,9 +192,7 @@ def polish_rounds(
     """Every polish of :func:`polish_schedule` from ``polish_from`` ``(p, 6)``; the best of them
     and ``best``."""
     c, B = contact_matrices(grasp, model)
-    # One after another in a single scan, so that one polish body is compiled (two copies, for the
-    # parallel polishes and the edge polishes, cost 2 s more to compile; the parallel width gained
-    # no speed).
+    # One after another in a single scan, so that one polish body is compiled.
     schedule = polish_schedule(polish_from.shape[0], options)
     threshold = jnp.asarray(schedule.threshold, c.dtype)
 
