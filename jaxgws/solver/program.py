@@ -1,26 +1,14 @@
-"""Exact Ferrari–Canny quality ``Q = min over ||u|| = 1 of h(u)``, batched and differentiable.
+"""The batched solver program: every stage of :mod:`jaxgws.solver.per_grasp` over the rows of a
+batch, as one program per batch size and options.
 
-The solver, for one grasp:
-
-1. *Seeds* (:mod:`jaxgws.starts`): screws about every contact and about every pair of contacts,
-   plus random directions, ranked by the exact support value.
-2. *Descent* (:mod:`jaxgws.descent`): preconditioned, smoothed Newton with continuation from the
-   best seeds in parallel; starts that join a better-seeded start's path are merged into it.
-3. *Polish* (:mod:`jaxgws.polish`): an active-set Newton solve of the optimality system that lands
-   on the kinked minimiser exactly. The best descent result is polished with one state tolerance
-   after another until a polish lands on a KKT point; only the grasps where none does run every
-   polish (:func:`polish_schedule`).
-
-A batch runs as one program (:func:`_solve_rows`, on each device's share of the rows): the seeds
-are scored on every grasp, and the grasps a seed certifies as Q = 0 skip the rest; the descent and
-polish stages run over fixed chunks of the rows still open and stop after them. The same program
-runs eagerly (compiled once per batch size) and inlined into a caller's ``jit``/``grad``/``vmap``.
-
-Every candidate direction met on the way is scored with the exact support function and the lowest
-wins, so the returned ``q = h(u)`` is always an upper bound on the true Q, attained to rounding when
-the minimiser was found. By Danskin's theorem the gradient of Q with respect to the grasp is the
-gradient of ``h(u*)`` with ``u*`` held fixed: the solve runs under ``stop_gradient`` and the final
-value is re-evaluated differentiably, so ``jax.grad`` needs no differentiation through iterations.
+The seeds (:mod:`jaxgws.solver.seeds`) are scored on every row, and the grasps a seed certifies
+as Q = 0 skip the rest; the descent (:mod:`jaxgws.solver.descent`, in pieces, merging starts that
+join a better-seeded start's path) and the polish (:mod:`jaxgws.solver.polish`, rounds until a KKT
+point) run over fixed chunks of the rows still open (:mod:`jaxgws.solver.rows`) and stop after
+them. Eagerly, :class:`_Engine` runs this program compiled for the padded batch size on every
+device's share (``shard_map``); under a caller's ``jit``/``grad``/``vmap`` the same program is
+inlined (:func:`_solve_traced`) under ``stop_gradient``, and ``h(u*)`` is re-evaluated
+differentiably (Danskin), so ``jax.grad`` needs no differentiation through iterations.
 """
 
 from __future__ import annotations
