@@ -50,7 +50,35 @@ from jaxgws.solver.support import contact_matrices, lever_arms, matrix_values
 from jaxgws.solver.xla_options import options_for
 
 
-def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions):
+class _Seeded(NamedTuple):
+    """The seed stage of ``b`` grasps.
+
+    Attributes:
+      seeds: ``(b, k, 6)`` candidate directions.
+      best: ``(b, 6)`` the best seed; value: ``(b,)`` its exact value (0 at rounding level).
+      starts: ``(b, S, 6)`` the descents' starts (preconditioned unit coordinates).
+    """
+
+    seeds: jax.Array
+    best: jax.Array
+    value: jax.Array
+    starts: jax.Array
+
+
+class _Descents(NamedTuple):
+    """The descents of ``b`` grasps with ``S`` starts each, between pieces.
+
+    Attributes:
+      y: ``(b, S, 6)`` unit points; level: ``(b, S)`` continuation levels;
+      kept: ``(b, S)`` whether the start still runs (not merged, its grasp open).
+    """
+
+    y: jax.Array
+    level: jax.Array
+    kept: jax.Array
+
+
+def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions) -> _Seeded:
     """Seeds ``(b, k, 6)``, the best one ``(b, 6)`` and its exact value ``(b,)``, and the descents'
     starts ``(b, S, 6)`` (preconditioned)."""
 
@@ -62,12 +90,8 @@ def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOp
         y0 = unit(seeds[order] / torque_preconditioner(lever_arms(g)))
         best = seeds[order[0]]
         # A best seed at rounding level certifies Q = 0: the grasp skips the descent.
-        return (
-            seeds,
-            best,
-            _above_rounding(norm.combine(matrix_values(best, c, B)), best, c, B),
-            y0,
-        )
+        value = _above_rounding(norm.combine(matrix_values(best, c, B)), best, c, B)
+        return _Seeded(seeds, best, value, y0)
 
     return jax.vmap(one)(grasp)
 
@@ -115,10 +139,9 @@ def _descend_open(
     chunk = _chunk(b * count, DESCENT_CHUNK)
     firsts, ends, merging = (jnp.asarray(x) for x in _pieces(options))
 
-    def piece(k, state):
-        y, level, kept = state
+    def piece(k, state: _Descents) -> _Descents:
         first, steps = firsts[k], ends[k] - firsts[k]
-        index, rows_kept = _compact(kept.reshape(-1), chunk)
+        index, rows_kept = _compact(state.kept.reshape(-1), chunk)
 
         def run(rows, part):
             def one(g: Grasp, y: jax.Array, level: jax.Array):
@@ -128,16 +151,16 @@ def _descend_open(
 
             return jax.vmap(one)(_take(grasp, rows // count), *part)
 
-        flat = (y.reshape(-1, 6), level.reshape(-1))
+        flat = (state.y.reshape(-1, 6), state.level.reshape(-1))
         y, level = _over_open(index, rows_kept, chunk, run, flat)
         y, level = y.reshape(b, count, 6), level.reshape(b, count)
-        kept = jnp.where(merging[k], merge_starts(y, kept, options.merge_distance), kept)
-        return y, level, kept
+        merged = merge_starts(y, state.kept, options.merge_distance)
+        return _Descents(y, level, jnp.where(merging[k], merged, state.kept))
 
     kept = jnp.broadcast_to(open_[:, None], (b, count))
-    state = (y0, jnp.zeros((b, count), y0.dtype), kept)
-    y, _, kept = jax.lax.fori_loop(0, firsts.shape[0], piece, state)
-    return jnp.where(kept[..., None], y, jnp.nan)
+    state = _Descents(y0, jnp.zeros((b, count), y0.dtype), kept)
+    state = jax.lax.fori_loop(0, firsts.shape[0], piece, state)
+    return jnp.where(state.kept[..., None], state.y, jnp.nan)
 
 
 class _PolishState(NamedTuple):
@@ -215,7 +238,7 @@ def _solve_rows(
     static = (norm, model, options)
     seeds, best, value, y0 = _in_chunks(
         lambda g: _seed_chunk(g, *static), grasp, _chunk(b, SEED_CHUNK)
-    )
+    )  # a _Seeded of the rows
     open_ = valid & ~(value <= options.force_closure_tol)
     found = _descend_open(grasp, y0, open_, *static)
 
