@@ -15,9 +15,15 @@ class SolverOptions(NamedTuple):
     Attributes:
       random_directions: random seeds scored per grasp.
       screw_axes: axes per contact for the contact-screw seeds.
-      screw_starts: seeds kept per contact from its best screws.
+      screw_starts: seeds kept per contact from its best screws (more for few contacts, so
+        that the seeds fill the descent starts: :func:`screws_per_contact`).
       random_starts: seeds kept from the best random directions.
       descent_starts: descents run from the best seeds (all pair screws are seeds too).
+      narrow_starts: of these, the last ``narrow_starts`` descend again from the best seeds, at a
+        first smoothing width of ``narrow_width`` (relative to the value) instead of
+        ``descent.width_start``: a wide first step can carry a descent out of a narrow basin
+        next to a good seed, a narrow one can stall at a kink far from the minimiser.
+      narrow_width: see ``narrow_starts``.
       descent: options of the smoothed Newton descent.
       merge_at: descent steps after which the solver merges starts: a start that lies within
         ``merge_distance`` (in preconditioned unit coordinates) of a better-seeded start of its
@@ -34,7 +40,9 @@ class SolverOptions(NamedTuple):
     screw_axes: int = 256
     screw_starts: int = 2
     random_starts: int = 2
-    descent_starts: int = 12
+    descent_starts: int = 14
+    narrow_starts: int = 2
+    narrow_width: float = 0.05
     descent: DescentOptions = DescentOptions()
     merge_at: tuple[int, ...] = (10, 15, 20, 25)
     merge_distance: float = 1e-4

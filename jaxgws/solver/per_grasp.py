@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgws.grasp import Grasp
-from jaxgws.solver.descent import descend, exact_value
+from jaxgws.solver.descent import descend, exact_value, level_for_width
 from jaxgws.solver.norms import ContactModel, Norm
 from jaxgws.solver.numerics import safe_norm, torque_preconditioner, unit
 from jaxgws.solver.options import SolverOptions
@@ -65,12 +65,20 @@ def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: Norm, k: int)
     return directions[_lowest(values, min(k, directions.shape[0]))]
 
 
+def screws_per_contact(n: int, options: SolverOptions) -> int:
+    """Contact screws kept per contact of an ``n``-contact grasp: ``screw_starts``, or more where
+    the seeds would not fill the descent starts (two contacts have 2 pair screws; with 2 screws
+    each, 8 seeds for 12 starts left a two-finger soft grasp 1.6e-3 above Q)."""
+    missing = options.descent_starts - n * (n - 1) - options.random_starts
+    return max(options.screw_starts, -(-missing // max(n, 1)))
+
+
 def seed_directions(
     grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions
 ) -> jax.Array:
     """Candidate directions ``(k, 6)`` for ONE grasp: pair screws, best contact screws, best randoms.
 
-    ``k = n (n - 1) + n * screw_starts + random_starts``.
+    ``k = n (n - 1) + n * m + random_starts``, ``m`` from :func:`screws_per_contact`.
     """
     c, B = contact_matrices(grasp, model)
     arms = lever_arms(grasp)
@@ -79,11 +87,11 @@ def seed_directions(
     rows, n = jnp.concatenate([c, B.reshape(-1, 6)]), c.shape[0]
 
     def best_screws(arm: jax.Array) -> jax.Array:
-        """The best ``screw_starts`` unit screws about the contact at lever ``arm``."""
+        """The best ``m`` unit screws about the contact at lever ``arm``."""
         products, size = screw_products(rows, arm, axes)
         values = products[:, :n] + safe_norm(products[:, n:].reshape(axes.shape[0], n, -1))
         h = jax.vmap(lambda v: norm.combine(v))(values) / size
-        picked = _lowest(h, min(options.screw_starts, axes.shape[0]))
+        picked = _lowest(h, min(screws_per_contact(n, options), axes.shape[0]))
         return unit(jax.vmap(lambda e: screw(e, arm))(axes[picked]))
 
     return jnp.concatenate(
@@ -95,10 +103,27 @@ def seed_directions(
     )
 
 
+def _narrow_count(starts: int, options: SolverOptions) -> int:
+    """How many of ``starts`` descents are narrow starts (at least one wide start remains)."""
+    return min(max(options.narrow_starts, 0), starts - 1)
+
+
 def _start_order(values: jax.Array, options: SolverOptions) -> jax.Array:
-    """Indices ``(S,)`` of the seeds the descents start from, by their exact ``values`` ``(k,)``,
-    best first; the descents run in ``y = u / s`` (``unit(seeds[order] / scale)``)."""
-    return _lowest(values, min(options.descent_starts, values.shape[0]))
+    """Indices ``(S,)`` of the seeds the descents start from, by their exact ``values`` ``(k,)``:
+    the best seeds, best first, then the best ``narrow_starts`` again (:func:`start_levels`); the
+    descents run in ``y = u / s`` (``unit(seeds[order] / scale)``)."""
+    starts = min(options.descent_starts, values.shape[0])
+    narrow = _narrow_count(starts, options)
+    order = _lowest(values, starts - narrow)
+    return jnp.concatenate([order, order[:narrow]])
+
+
+def start_levels(starts: int, options: SolverOptions) -> np.ndarray:
+    """First continuation levels ``(S,)`` of the ``S = starts`` descents of :func:`_start_order`:
+    0 (the first width ``descent.width_start``), then the narrow starts' level."""
+    narrow = _narrow_count(starts, options)
+    level = level_for_width(options.narrow_width, options.descent)
+    return np.asarray([0.0] * (starts - narrow) + [level] * narrow)
 
 
 def pick_candidates(
@@ -127,7 +152,8 @@ def descend_candidates(
     scale = torque_preconditioner(lever_arms(grasp))
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
     y0 = unit(seeds[_start_order(values, options)] / scale)
-    y = jax.vmap(lambda y0: descend(y0, c, B, scale, norm, options.descent))(y0)
+    levels = jnp.asarray(start_levels(y0.shape[0], options), y0.dtype)
+    y = jax.vmap(lambda y0, l0: descend(y0, c, B, scale, norm, options.descent, l0))(y0, levels)
     return pick_candidates(grasp, seeds, y, norm, model, options)
 
 

@@ -33,6 +33,7 @@ from jaxgws.solver.per_grasp import (
     pick_candidates,
     polish_schedule,
     seed_directions,
+    start_levels,
 )
 from jaxgws.solver.polish import polish_certified
 from jaxgws.solver.rows import (
@@ -158,7 +159,8 @@ def _descend_open(
         return _Descents(y, level, jnp.where(merging[k], merged, state.kept))
 
     kept = jnp.broadcast_to(open_[:, None], (b, count))
-    state = _Descents(y0, jnp.zeros((b, count), y0.dtype), kept)
+    levels = jnp.broadcast_to(jnp.asarray(start_levels(count, options), y0.dtype), (b, count))
+    state = _Descents(y0, levels, kept)
     state = jax.lax.fori_loop(0, firsts.shape[0], piece, state)
     return jnp.where(state.kept[..., None], state.y, jnp.nan)
 
