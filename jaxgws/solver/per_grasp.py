@@ -49,14 +49,16 @@ def _lowest(values: jax.Array, k: int) -> jax.Array:
     big = jnp.finfo(values.dtype).max
     values = jnp.where(jnp.isfinite(values), jnp.minimum(values, big), big)
     index = jnp.arange(values.shape[0])
-    picked = []
-    for _ in range(k):
+
+    def pick(j, state):  # a loop, not unrolled: each unrolled pick is compiled code of its own
+        values, picked = state
         # argmin as two plain reductions: XLA's CPU code for the variadic (value, index) reduce
         # of argmin is several times slower.
         i = jnp.min(jnp.where(values == jnp.min(values), index, values.shape[0]))
-        picked.append(i)
-        values = values.at[i].set(jnp.inf)  # above ``big``: never picked again while others remain
-    return jnp.stack(picked)
+        # inf is above ``big``: never picked again while others remain
+        return values.at[i].set(jnp.inf), picked.at[j].set(i)
+
+    return jax.lax.fori_loop(0, k, pick, (values, jnp.zeros(k, index.dtype)))[1]
 
 
 def _best(directions: jax.Array, c: jax.Array, B: jax.Array, norm: Norm, k: int) -> jax.Array:

@@ -104,10 +104,13 @@ def merge_starts(y: jax.Array, kept: jax.Array, distance: float) -> jax.Array:
     # The y are unit vectors: ||y_s - y_r||^2 = 2 - 2 y_s . y_r, products written as sums (XLA's
     # CPU dot runs one library call per grasp).
     near = 1.0 - jnp.sum(y[:, :, None, :] * y[:, None, :, :], axis=-1) < 0.5 * distance**2
-    for s in range(1, y.shape[1]):
-        drop = jnp.any(near[:, s, :s] & kept[:, :s], axis=1)
-        kept = kept.at[:, s].set(kept[:, s] & ~drop)
-    return kept
+    earlier = jnp.arange(y.shape[1])
+
+    def merge(s, kept):  # a loop over the starts in rank order (unrolled, each is compiled anew)
+        drop = jnp.any(near[:, s, :] & kept & (earlier < s), axis=1)
+        return kept.at[:, s].set(kept[:, s] & ~drop)
+
+    return jax.lax.fori_loop(1, y.shape[1], merge, kept)
 
 
 def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
