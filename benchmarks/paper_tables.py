@@ -5,7 +5,7 @@ Protocol (the paper's Section 4.2): mu = 0.3, lam = 1, L-inf; 3-contact grasps o
 from the object's surface; "the centroid of the point cloud was regarded as the center of mass".
 Here: contacts uniform on the mesh surface (trimesh, area-weighted), inward normals = minus the face
 normals, the centre of mass = the centroid of a dense uniform surface point cloud (20,000 points)
-of the same mesh, and a grasp is kept when the exact Q (``jaxgws.quality.ferrari_canny``) is > 0.
+of the same mesh, and a grasp is kept when the exact Q (``jaxgws.ferrari_canny``) is > 0.
 
 Rows: Proposed (CBF, ``jaxgws.cbf.q_distance``), Qhull-m for m in 5, 8, 9, 10, 13, 15, 17
 (``jaxgws.paper.qhull.qhull_q``; a row whose estimated run time exceeds ``--budget`` seconds is
@@ -98,7 +98,7 @@ NOTES = """## Notes
   grasp is not force closure); the L-inf hull has (m + 1)^n points, which is why rows are skipped
   by the time budget (the estimate extrapolates the previous row's time by the point ratio to the
   power 1.5, or times one grasp). The paper's own Qhull-15 on 5 contacts took 464 s per grasp.
-- The exact Q is `jaxgws.quality.ferrari_canny` (L-inf, lam = 1); the certified reference
+- The exact Q is `jaxgws.ferrari_canny` (L-inf, lam = 1); the certified reference
   (`jaxgws.reference.certified_q`) was not run here.
 - Centre of mass: the paper's 'centroid of the point cloud' (here a uniform surface cloud of the
   mesh), not the centroid of the contact points.

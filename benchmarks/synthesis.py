@@ -4,7 +4,7 @@ For each object (banana 3 contacts, power drill 4, bleach cleanser 5; mu = 0.3, 
 
 - **synthesis**: ``jaxgws.synthesis.optimize`` from ``batch`` uniform random starts for ``steps``
   steps; share of grasps that end force closure, median and best exact Q (re-scored with
-  ``jaxgws.quality.ferrari_canny``), wall time (compilation included, and reported apart).
+  ``jaxgws.ferrari_canny``), wall time (compilation included, and reported apart).
 - **sampling**: ``batch * steps`` antipodal candidates (``jaxgws.sampling.sample_grasps``), every
   one scored with the exact ``ferrari_canny``; the best exact Q among them. (Scoring them all
   exactly costs less than the optimisation; earlier runs screened with the surrogate and re-scored
