@@ -74,8 +74,8 @@ def _residual(z, c, B, states: ContactStates, norm: Norm):
 def _jacobian(z, c, B, states, norm):
     """Jacobian ``(N, N)`` of :func:`_residual` in closed form (``N = 7 + n (m + 1)``).
 
-    Forward-mode autodiff of the residual costs a third more per polish: it pushes ``N`` tangents
-    through the state selections. The pieces: the Hessian of a smooth contact value
+    Forward-mode autodiff of the residual would push ``N`` tangents through the state
+    selections. The pieces: the Hessian of a smooth contact value
     ``B_i^T (I - e_i e_i^T) B_i / ||B_i u||`` (``e_i`` the unit ``B_i u``), the gradient of
     ``a_i``, which is ``c_i + B_i^T e_i``, the rows of ``B_i``, and a 0/1 diagonal for the
     multipliers a state fixes at 0.
@@ -193,8 +193,7 @@ def is_kkt_point(
 
     Then ``Q u`` is a subgradient of ``h`` at ``u``: a convex combination of support points of
     the contacts (hinge weights in [0, 1], tangential forces inside their cones), so ``u`` is a
-    stationary point of ``h`` on the sphere. On the YCB pools, the solver's other polishes improved
-    on such a point by at most 1.2e-8 relative: which stationary point is found is decided by the
+    stationary point of ``h`` on the sphere; which stationary point is found is decided by the
     descents' starts, not by the polish.
     """
     n, m, _ = B.shape
