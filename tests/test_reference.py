@@ -175,6 +175,7 @@ def test_certified_does_not_abort_the_process():
         import numpy as np
         from jaxgws.reference import _prepare, _support, certified_solve
         from jaxgws.grasp import make_grasp
+        from jaxgws.solver.norms import LINF
         case = {{k: np.asarray(v) for k, v in {_CRASH!r}.items()}}
         s = certified_solve(case["contacts"], case["normals"], case["com"], mu=0.3, tol=1e-6)
         g = make_grasp(case["contacts"], case["normals"], case["com"], mu=0.3)
