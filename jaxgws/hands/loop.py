@@ -7,7 +7,7 @@ its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
     E = -w_q S + w_d sum_i |d_i| + w_p sum_s max(0, r_s - phi(c_s))
 
 - ``S``: exact Q of the contacts (the object's nearest surface points to the contact geoms, the
-  mesh's inward normals there) in its signed form (:func:`jaxgws.surrogate.envelope_value` at the
+  mesh's inward normals there) in its signed form (:func:`jaxgws.synthesis.surrogate.envelope_value` at the
   exact solver's minimising direction, recomputed every ``exact_every`` steps): ``= Q`` inside
   force closure, ``<= 0`` outside, with the envelope gradient; ``energy="frictionless"`` uses
   DexGraspNet's ``-|| sum_i (n_i, lam r_i x n_i) ||`` (unit normal forces) in its place;
@@ -43,8 +43,9 @@ from jaxgws.hands.kinematics import (
     local_frames,
 )
 from jaxgws.hands.model import Hand
-from jaxgws.quality import SolverOptions, ferrari_canny, solve_direction
-from jaxgws.surrogate import envelope_value
+from jaxgws.solver import SolverOptions, ferrari_canny, solve_direction
+from jaxgws.solver.norms import HARD, LINF, SOFT
+from jaxgws.synthesis.surrogate import envelope_value
 
 ENERGIES = ("exact_q", "frictionless")
 
@@ -161,7 +162,7 @@ def _energy_one(prm: _Params, u, grow, hand: Hand, field: Field, st: _Static, cf
     opts, energy = cfg
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
     g = _grasp(contacts, normals, st)
-    score = envelope_value(u, g, "linf") if energy == "exact_q" else _frictionless(g)
+    score = envelope_value(u, g, LINF) if energy == "exact_q" else _frictionless(g)
     total = (
         -opts.w_q * score
         + grow * opts.w_distance * jnp.sum(jnp.abs(gaps))
@@ -185,7 +186,7 @@ def _directions(prm: _Params, hand: Hand, field: Field, st: _Static, soft: bool)
     def one(p):
         contacts, normals, _, _ = _contacts_of(hand, _pose(p, st), field, st)
         g = jax.lax.stop_gradient(_grasp(contacts, normals, st))
-        return solve_direction(g, "linf", soft, _LOOP_SOLVER)
+        return solve_direction(g, LINF, SOFT if soft else HARD, _LOOP_SOLVER)
 
     return jax.vmap(one)(prm)
 

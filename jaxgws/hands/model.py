@@ -19,7 +19,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxgws.grasp import CONTACT_MODELS, check_option
+from jaxgws.grasp import check_option
+from jaxgws.solver.norms import CONTACT_MODELS
 
 
 class _Bundled(NamedTuple):
