@@ -97,7 +97,7 @@ def main() -> int:
     from jaxgws.geometry.mesh import bundled_objects, load_mesh
     from jaxgws.geometry.sampling import sample_grasps
     from jaxgws.io import write_grasps
-    from jaxgws.quality import compile_for, quality
+    from jaxgws.solver import compile_for, quality
 
     work = pathlib.Path(tempfile.mkdtemp(prefix="jaxgws_dataset_"))
     cache = str(work / "xla")

@@ -24,9 +24,9 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
+from jaxgws import ferrari_canny  # noqa: E402
 from jaxgws.geometry.mesh import load_mesh  # noqa: E402
 from jaxgws.geometry.sampling import sample_grasps  # noqa: E402
-from jaxgws.quality import ferrari_canny  # noqa: E402
 from jaxgws.reference import certified_q  # noqa: E402
 
 OUT = pathlib.Path(__file__).resolve().parent / "results" / "torque_scale_sweep.md"

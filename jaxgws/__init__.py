@@ -8,13 +8,14 @@ The main entry points::
     grasps = jaxgws.sample_grasps(mesh, 3, 1000, method="antipodal")
     jaxgws.score_dataset(["a.npz", "more/"], "out/", engine="ray")  # many files -> Parquet
 
-Submodules: ``reference`` (CPU certified Q and the Qhull-m baseline), ``cbf`` (the seed paper's
-continuous boundary formulation, for reproduction), ``conic`` (batched SOCP solver), ``synthesis``
-(gradient-based grasp synthesis), ``sharding`` (data parallelism over devices), ``plot``
-(matplotlib helpers); these load on first use. ``xla_options.cpu_options()`` gives the CPU compile
-options the solver's programs use, for a caller's own ``jax.jit`` around it. ``import jaxgws.torch``
-gives the same Q on PyTorch tensors, with torch's autograd (``pip install 'jaxgws[torch]'``;
-nothing else imports torch).
+Packages: ``solver`` (the exact Q), ``paper`` (the seed paper's CBF, conic solver and Qhull-m
+baseline, for reproduction), ``synthesis`` (gradient-based grasp synthesis), ``geometry`` (meshes,
+surfaces, samplers), ``hands`` (MuJoCo hands: kinematics, hand-level synthesis, the hold test),
+``dataset`` (many files on Ray), ``io`` (grasp files), ``cli`` (the command line). Short names load on
+first use: ``reference`` (CPU certified Q), ``cbf``, ``conic``, ``synthesis``, ``surrogate``,
+``sharding`` (data parallelism over devices), ``xla_options`` (``cpu_options()`` for a caller's own
+``jax.jit``), ``plot`` (matplotlib helpers). ``import jaxgws.torch`` gives the same Q on PyTorch
+tensors, with torch's autograd (``pip install 'jaxgws[torch]'``; nothing else imports torch).
 """
 
 import importlib
@@ -23,17 +24,26 @@ from jaxgws.dataset import score_dataset
 from jaxgws.geometry.mesh import ObjectMesh, bundled_objects, load_mesh
 from jaxgws.geometry.sampling import SampledGrasps, sample_grasps
 from jaxgws.grasp import Grasp, make_grasp
-from jaxgws.quality import QualityResult, SolverOptions, ferrari_canny, quality
-from jaxgws.resist import ResistResult, resist
-from jaxgws.support import support_value
+from jaxgws.paper.resist import ResistResult, resist
+from jaxgws.solver import QualityResult, SolverOptions, ferrari_canny, quality
+from jaxgws.solver.support import support_value
 
-_LAZY = ("cbf", "conic", "plot", "reference", "sharding", "synthesis", "surrogate")
+# Submodules that load on first use (matplotlib, scipy's Qhull), by their short names.
+_LAZY = {
+    "cbf": "jaxgws.paper.cbf",
+    "conic": "jaxgws.paper.conic",
+    "plot": "jaxgws.plot",
+    "reference": "jaxgws.reference",
+    "sharding": "jaxgws.solver.sharding",
+    "surrogate": "jaxgws.synthesis.surrogate",
+    "synthesis": "jaxgws.synthesis",
+    "xla_options": "jaxgws.solver.xla_options",
+}
 
 
 def __getattr__(name: str):
-    # Heavy or optional submodules (matplotlib, scipy's Qhull) load on first use.
     if name in _LAZY:
-        return importlib.import_module(f"jaxgws.{name}")
+        return importlib.import_module(_LAZY[name])
     raise AttributeError(f"module 'jaxgws' has no attribute {name!r}")
 
 

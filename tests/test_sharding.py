@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from jaxgws.grasp import make_grasp
-from jaxgws.sharding import pad_rows, padded_size, shard_batch, sharded
-from jaxgws.support import support_value
+from jaxgws.solver.sharding import pad_rows, padded_size, shard_batch, sharded
+from jaxgws.solver.support import support_value
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -70,10 +70,12 @@ _TWO_DEVICES = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 2, jax.devices()
     from jaxgws.geometry.mesh import load_mesh
-    from jaxgws.quality import SolverOptions, _engine, compile_for, quality
+    from jaxgws.solver import SolverOptions, compile_for, quality
+    from jaxgws.solver.norms import HARD, LINF
+    from jaxgws.solver.program import _engine
     from jaxgws.geometry.sampling import sample_grasps
-    from jaxgws.sharding import _shard_map, sharded
-    from jaxgws.xla_options import cpu_options
+    from jaxgws.solver.sharding import _shard_map, sharded
+    from jaxgws.solver.xla_options import cpu_options
     from test_sharding import _batch, _support_fn
 
     # Closed-form kernel: bit for bit the same on two devices as on one.
@@ -96,7 +98,7 @@ _TWO_DEVICES = textwrap.dedent(
     g = sample_grasps(m, 4, 32, seed=0)
     c, n = g.contacts[:16], g.normals[:16]
     com = np.asarray(m.vertices).mean(0)
-    engine = _engine("linf", False, SolverOptions(), tuple(jax.devices()))
+    engine = _engine(LINF, HARD, SolverOptions(), tuple(jax.devices()))
     assert engine.sharding.mesh.devices.size == 2
     # compile_for compiles ahead of time what later calls of that size run: 24 grasps run 16 rows
     # per device, and so do 16 (padded: 8 rows and 8 padding per device). Nothing is left.

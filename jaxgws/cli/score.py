@@ -115,7 +115,7 @@ class ExactScorer:
 
     def compile(self, contacts, normals, com, mu, size: int | None = None) -> None:
         """Compile for batches of ``size`` rows before the first chunk (so it is timed apart)."""
-        from jaxgws.quality import compile_for
+        from jaxgws.solver import compile_for
 
         if self.contact_model != "hard":
             return  # compile_for knows hard fingers only: soft ones compile in the first chunk
@@ -131,7 +131,7 @@ class ExactScorer:
         )
 
     def __call__(self, contacts, normals, com, mu, size: int | None = None) -> Chunk:
-        from jaxgws.quality import quality
+        from jaxgws.solver import quality
 
         r = quality(
             contacts,
@@ -148,7 +148,7 @@ class ExactScorer:
 
 def _cbf_scorer(norm: str, torque_scale: float, *_hard) -> Callable[..., Chunk]:
     """The seed paper's CBF Q (hard fingers: other contact models are refused at the boundary)."""
-    from jaxgws.cbf import q_distance
+    from jaxgws.paper.cbf import q_distance
 
     def score(contacts, normals, com, mu, size=None) -> Chunk:
         q = np.asarray(q_distance(contacts, normals, com, mu=mu, torque_scale=torque_scale).q)
@@ -159,7 +159,7 @@ def _cbf_scorer(norm: str, torque_scale: float, *_hard) -> Callable[..., Chunk]:
 
 def _qhull_scorer(norm: str, torque_scale: float, *_hard) -> Callable[..., Chunk]:
     """Qhull-m with m = 8 pyramid sides, the paper's baseline (hard fingers)."""
-    from jaxgws.reference import qhull_q
+    from jaxgws.paper.qhull import qhull_q
 
     def score(contacts, normals, com, mu, size=None) -> Chunk:
         q = np.asarray(
@@ -172,9 +172,9 @@ def _qhull_scorer(norm: str, torque_scale: float, *_hard) -> Callable[..., Chunk
 
 # --method -> (the module it needs, its scorer factory); the baselines score hard fingers only.
 METHODS: dict[str, tuple[str, Callable[..., Callable[..., Chunk]]]] = {
-    "exact": ("jaxgws.quality", ExactScorer),
-    "cbf": ("jaxgws.cbf", _cbf_scorer),
-    "qhull": ("jaxgws.reference", _qhull_scorer),
+    "exact": ("jaxgws.solver", ExactScorer),
+    "cbf": ("jaxgws.paper.cbf", _cbf_scorer),
+    "qhull": ("jaxgws.paper.qhull", _qhull_scorer),
 }
 
 

@@ -6,7 +6,7 @@ with one row per grasp, columns ``file`` (the input path as given), ``row`` (the
 its file), ``q`` and ``force_closure``.
 
 Work is cut into blocks of ``block_size`` rows of one file. Each block is read, scored with
-:func:`jaxgws.quality.quality` and written to its own part file under a name fixed by the file
+:func:`jaxgws.quality` and written to its own part file under a name fixed by the file
 and the block's first row, through a temporary file and a rename. So:
 
 - an interrupted run keeps its finished blocks, and ``resume=True`` scores only the others
@@ -125,7 +125,7 @@ def score_dataset(
         ``row``, ``q``, ``force_closure``; read it with :func:`read_results`.
       mu, com: override the files' friction coefficient / centre of mass (a file without a com
         needs ``com``); ``mu`` defaults to the file's, else 0.3.
-      norm, torque_scale: as for :func:`jaxgws.quality.quality`.
+      norm, torque_scale: as for :func:`jaxgws.quality`.
       engine: ``"local"`` (this process, its JAX devices) or ``"ray"`` (see the module docs).
       address: Ray cluster to join (``"auto"``, ``"ray://head:10001"``); None starts a local one.
       workers: Ray actors (default: one per GPU of the cluster, else one per CPU core).

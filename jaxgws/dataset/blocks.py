@@ -85,7 +85,7 @@ def score_block(
     """
     import pyarrow as pa
 
-    from jaxgws.quality import quality
+    from jaxgws.solver import quality
 
     t = time.perf_counter()
     try:

@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d import Axes3D
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-from jaxgws.grasp import NORMS, Grasp, check_option, make_grasp
+from jaxgws.grasp import Grasp, check_option, make_grasp
 from jaxgws.plot.common import (
     ArrayLike,
     as_positive,
@@ -22,7 +22,8 @@ from jaxgws.plot.common import (
     set_equal,
     sphere_directions,
 )
-from jaxgws.support import support_forces, wrench
+from jaxgws.solver.norms import NORMS
+from jaxgws.solver.support import support_forces, wrench
 
 SUBSPACES = ("force", "torque")
 

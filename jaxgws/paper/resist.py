@@ -12,7 +12,7 @@ in the contact frames ``(t1_i, t2_i, n_i)``; one grasp per kernel, vmapped over 
 
 Sign convention: ``wrench`` is the wrench that the *environment* applies to the object (gravity,
 a push), in the library's scaled coordinates ``(force, lam * torque about com)`` (the same as
-:func:`jaxgws.support.wrench`; with the default ``lam = 1`` they are plain N and N m). The
+:func:`jaxgws.solver.support.wrench`; with the default ``lam = 1`` they are plain N and N m). The
 returned forces are those the fingers apply to the object, and they satisfy
 ``support.wrench(forces, 0, grasp) = -wrench``. Example: a 0.5 kg object held against gravity
 (``z`` up, gravity acting at the centre of mass, so no torque about it)::
@@ -34,8 +34,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxgws import conic
 from jaxgws.grasp import ArrayLike, Grasp, contact_frames, make_grasp, skew
+from jaxgws.paper import conic
 
 
 class ResistResult(NamedTuple):
