@@ -44,7 +44,7 @@ from jaxgws.hands.kinematics import (
 )
 from jaxgws.hands.model import Hand
 from jaxgws.solver import SolverOptions, ferrari_canny, solve_direction
-from jaxgws.solver.norms import HARD, LINF, SOFT
+from jaxgws.solver.norms import LINF, SOFT
 from jaxgws.synthesis.surrogate import envelope_value
 
 ENERGIES = ("exact_q", "frictionless")
@@ -182,16 +182,16 @@ _LOOP_SOLVER = SolverOptions(
 )
 
 
-def _directions(prm: _Params, hand: Hand, field: Field, st: _Static, soft: bool) -> jax.Array:
+def _directions(prm: _Params, hand: Hand, field: Field, st: _Static) -> jax.Array:
     def one(p):
         contacts, normals, _, _ = _contacts_of(hand, _pose(p, st), field, st)
         g = jax.lax.stop_gradient(_grasp(contacts, normals, st))
-        return solve_direction(g, LINF, SOFT if soft else HARD, _LOOP_SOLVER)
+        return solve_direction(g, LINF, hand.contact_model, _LOOP_SOLVER)
 
     return jax.vmap(one)(prm)
 
 
-def _make_run(hand: Hand, optimizer, cfg, soft: bool):
+def _make_run(hand: Hand, optimizer, cfg):
     opts, energy = cfg
 
     def batch_energy(prm, u, grow, field, st):
@@ -205,7 +205,7 @@ def _make_run(hand: Hand, optimizer, cfg, soft: bool):
         if energy == "exact_q":
             u = jax.lax.cond(
                 index % opts.exact_every == 0,
-                lambda: _directions(prm, hand, field, st, soft),
+                lambda: _directions(prm, hand, field, st),
                 lambda: u,
             )
         grow = 1.0 + opts.ramp * index / max(opts.steps - 1, 1)
@@ -231,9 +231,8 @@ def _run_for(hand: Hand, opts: HandSynthesisOptions, energy: str):
     """The jitted loop of one hand, options and energy (kept: a new object reuses its program)."""
     key = (hand.xml_path, hand.contact_names, hand.contact_model, hand.torsion, opts, energy)
     if key not in _RUNS:
-        soft = hand.contact_model == "soft"
         lr = optax.cosine_decay_schedule(opts.lr, max(opts.steps, 1), alpha=0.2)
-        _RUNS[key] = _make_run(hand, optax.adam(lr), (opts, energy), soft)
+        _RUNS[key] = _make_run(hand, optax.adam(lr), (opts, energy))
     return _RUNS[key]
 
 
@@ -351,7 +350,7 @@ def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, 
     body = exact_query(mesh, bs)
     pen = np.maximum(hand.body_spheres.radius - body.distance, 0.0).max(axis=1)
     lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
-    soft = hand.contact_model == "soft"
+    soft = hand.contact_model is SOFT
     q = np.asarray(
         ferrari_canny(
             contacts,

@@ -19,14 +19,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxgws.grasp import check_option
-from jaxgws.solver.norms import CONTACT_MODELS
+from jaxgws.solver.norms import HARD, SOFT, ContactModel
 
 
 class _Bundled(NamedTuple):
     file: str
     contacts: tuple[str, ...]
-    contact_model: str
+    contact_model: ContactModel
     torsion: float
     open_pose: tuple[float, ...] | None
 
@@ -35,11 +34,11 @@ _BUNDLED = {
     "allegro": _Bundled(
         "allegro.xml",
         ("ff_tip", "mf_tip", "rf_tip", "th_tip"),
-        "hard",
+        HARD,
         0.0,
         (0.0, 0.15, 0.15, 0.15) * 3 + (1.1, 0.3, 0.2, 0.2),
     ),
-    "parallel-jaw": _Bundled("parallel_jaw.xml", ("left_pad", "right_pad"), "soft", 0.005, None),
+    "parallel-jaw": _Bundled("parallel_jaw.xml", ("left_pad", "right_pad"), SOFT, 0.005, None),
 }
 
 
@@ -63,7 +62,8 @@ class Hand(NamedTuple):
       joint_names: ``J`` names in qpos order.
       joint_low, joint_high: ``(J,)`` ranges (rad or m).
       contact_geoms: ``n`` geom ids; contact_names: their names.
-      contact_model: ``"hard"`` or ``"soft"``; torsion: soft-finger coefficient (m).
+      contact_model: ``HARD`` or ``SOFT`` (:mod:`jaxgws.solver.norms`); torsion: soft-finger
+        coefficient (m).
       default_open: ``(J,)`` open-hand joint values.
       body_spheres: :class:`Spheres` of every collision geom (penetration).
       contact_spheres: :class:`Spheres` of the contact geoms (``geom`` indexes 0..n-1).
@@ -78,7 +78,7 @@ class Hand(NamedTuple):
     joint_high: np.ndarray
     contact_geoms: tuple[int, ...]
     contact_names: tuple[str, ...]
-    contact_model: str
+    contact_model: ContactModel
     torsion: float
     default_open: np.ndarray
     body_spheres: Spheres
@@ -194,8 +194,8 @@ def load(
         if c not in geom_names:
             raise ValueError(f"contacts: no geom named {c!r} in {path}")
         ids.append(geom_names.index(c))
-    soft = (spec.contact_model == "soft") if (soft is None and spec is not None) else bool(soft)
-    contact_model = check_option("contact_model", "soft" if soft else "hard", CONTACT_MODELS)
+    soft = (spec.contact_model is SOFT) if (soft is None and spec is not None) else bool(soft)
+    contact_model = SOFT if soft else HARD
     if torsion is None:
         torsion = spec.torsion if spec is not None and soft else (0.005 if soft else 0.0)
     if soft and not torsion > 0:
