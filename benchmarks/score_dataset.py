@@ -13,6 +13,8 @@ Needs the ray extra (``pip install -e '.[ray]'``). Steps, all in one run so the 
 4. ``score_dataset(..., engine="ray")`` with 1 and 2 workers on a local cluster it starts: wall
    time (cluster and actor start-up included) and the steady rate (rows after the first block
    over the time from the first block to the last).
+5. Sampling and scoring in one run: ``score_dataset(meshes, sample=Sampling(count, 4))`` on Ray
+   with the most workers of step 4, against step 2's sampling plus step 4's scoring.
 
 A warm-up run fills a persistent XLA cache first, so no figure includes a cold compilation.
 Writes benchmarks/results/score_dataset[_quick].json.
@@ -52,7 +54,7 @@ def _single(path, out, chunk, cache, work) -> dict:
     return {"wall": wall, **json.loads(timings.read_text())}
 
 
-def _ray(files, out, chunk, workers) -> dict:
+def _ray(files, out, chunk, workers, **kwargs) -> dict:
     from jaxgws.dataset import score_dataset
 
     times: list[tuple[float, int]] = []
@@ -64,6 +66,7 @@ def _ray(files, out, chunk, workers) -> dict:
         workers=workers,
         block_size=chunk,
         progress=lambda d: times.append((time.perf_counter(), d.rows)),
+        **kwargs,
     )
     wall = time.perf_counter() - t0
     steady_rows = sum(r for _, r in times[1:])
@@ -170,6 +173,20 @@ def main() -> int:
             r["steady_vs_single_compute"] = r["steady_rows_per_s"] / single["rows_per_s_compute"]
             result["ray"].append(r)
             print("ray", json.dumps(r), flush=True)
+
+        # 5. Sample and score in one run, against sampling first and then scoring.
+        from jaxgws.dataset import Sampling
+
+        w = max(args.workers)
+        r = _ray(bundled_objects(), work / "sampled", chunk, w, sample=Sampling(count, 4))
+        apart = result["sample_dataset_s"] + next(
+            x["wall"] for x in result["ray"] if x["workers"] == w
+        )
+        r["rows_per_s_wall"] = rows / r["wall"]
+        r["separate_wall"] = apart
+        r["one_run_vs_separate"] = apart / r["wall"]
+        result["sample_and_score"] = r
+        print("sample+score", json.dumps(r), flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     name = "score_dataset_quick.json" if args.quick else "score_dataset.json"

@@ -7,10 +7,12 @@ Grasp files (``k`` grasps of ``n`` contacts, normals pointing INTO the object):
 - ``.npy``: a float array ``(k, n, 6)``, each contact's point then normal, or a structured array of
   ``k`` records with fields ``contacts`` and ``normals`` of shape ``(n, 3)``.
 - ``.csv``: a header row, then one grasp per row. Columns ``p{i}x,p{i}y,p{i}z,n{i}x,n{i}y,n{i}z``
-  for contact ``i = 0 .. n-1`` (any order) and optionally ``mu``. Blank lines and lines starting
-  with ``#`` are skipped.
-- ``.parquet`` (needs pyarrow): one grasp per row, the CSV's columns as float columns, optional
-  ``mu`` column; a centre of mass for the whole file in the schema metadata key ``com`` (JSON).
+  for contact ``i = 0 .. n-1`` (any order), optionally ``mu`` and a centre of mass per grasp
+  ``comx,comy,comz`` (a file of many objects). Blank lines and lines starting with ``#`` are
+  skipped.
+- ``.parquet`` (needs pyarrow): one grasp per row, the CSV's columns as float columns; a centre of
+  mass per grasp (``comx,comy,comz`` columns, e.g. one object per row group) or for the whole file
+  in the schema metadata key ``com`` (JSON).
 
 Result files hold ``q`` and ``force_closure`` per grasp (``.npz``, ``.csv``, or ``.parquet`` with
 pyarrow). Every problem raises :class:`GraspFileError` with one line naming the file, and the line
@@ -27,7 +29,7 @@ import re
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -119,14 +121,30 @@ def _read_npy(path: str) -> GraspFile:
 _CSV_COLUMN = re.compile(r"^([pn])(\d+)([xyz])$")
 
 
-def _csv_layout(path: str, header: list[str], line: int) -> tuple[int, np.ndarray, int | None]:
-    """Number of contacts, column index of each ``(contact, p|n, xyz)`` slot, mu column."""
+class _Layout(NamedTuple):
+    """Columns of a CSV or Parquet grasp table: ``n`` contacts, ``index`` ``(n, 2, 3)`` of each
+    ``(contact, p|n, xyz)`` slot, the ``mu`` column and the ``com`` columns ``(3,)`` (or None)."""
+
+    n: int
+    index: np.ndarray
+    mu: int | None
+    com: np.ndarray | None
+
+
+_COM_COLUMNS = ("comx", "comy", "comz")
+
+
+def _csv_layout(path: str, header: list[str], line: int) -> _Layout:
+    """The layout of a header; :class:`GraspFileError` for unknown, repeated or missing columns."""
     slots: dict[tuple[int, int, int], int] = {}
     mu_col = None
+    com_cols: dict[str, int] = {}
     for j, name in enumerate(header):
         m = _CSV_COLUMN.match(name)
         if name == "mu":
             mu_col = j
+        elif name in _COM_COLUMNS:
+            com_cols[name] = j
         elif m:
             key = (int(m[2]), "pn".index(m[1]), "xyz".index(m[3]))
             if key in slots:
@@ -135,8 +153,11 @@ def _csv_layout(path: str, header: list[str], line: int) -> tuple[int, np.ndarra
         else:
             raise GraspFileError(
                 f"{path}: line {line}: unknown column {name!r}; expected a header like "
-                "p0x,p0y,p0z,n0x,n0y,n0z,p1x,... (and optionally mu)"
+                "p0x,p0y,p0z,n0x,n0y,n0z,p1x,... (and optionally mu, comx,comy,comz)"
             )
+    if com_cols and len(com_cols) != 3:
+        missing = ", ".join(c for c in _COM_COLUMNS if c not in com_cols)
+        raise GraspFileError(f"{path}: line {line}: the header lacks column(s) {missing}")
     if not slots:
         raise GraspFileError(f"{path}: line {line}: the header names no contact columns (p0x, ...)")
     n = 1 + max(k[0] for k in slots)
@@ -149,7 +170,8 @@ def _csv_layout(path: str, header: list[str], line: int) -> tuple[int, np.ndarra
                         f"{path}: line {line}: the header lacks column {kind}{i}{axis}"
                     )
                 index[i, a, b] = slots[(i, a, b)]
-    return n, index, mu_col
+    com = np.asarray([com_cols[c] for c in _COM_COLUMNS]) if com_cols else None
+    return _Layout(n, index, mu_col, com)
 
 
 def _read_csv(path: str) -> GraspFile:
@@ -165,7 +187,7 @@ def _read_csv(path: str) -> GraspFile:
                     continue
                 if header is None:
                     header = [c.strip() for c in row]
-                    n, index, mu_col = _csv_layout(path, header, line)
+                    layout = _csv_layout(path, header, line)
                     continue
                 if len(row) != len(header):
                     raise GraspFileError(
@@ -187,10 +209,11 @@ def _read_csv(path: str) -> GraspFile:
     if header is None:
         raise GraspFileError(f"{path}: the file is empty (no header row)")
     table = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(header))
-    grasp = table[:, index]  # (k, n, 2, 3)
-    mu = table[:, mu_col] if mu_col is not None else None
+    grasp = table[:, layout.index]  # (k, n, 2, 3)
+    mu = table[:, layout.mu] if layout.mu is not None else None
+    com = table[:, layout.com] if layout.com is not None else None
     return GraspFile(
-        path, grasp[:, :, 0], grasp[:, :, 1], None, mu, np.asarray(lines, dtype=np.int64)
+        path, grasp[:, :, 0], grasp[:, :, 1], com, mu, np.asarray(lines, dtype=np.int64)
     )
 
 
@@ -204,21 +227,23 @@ def _read_parquet(path: str) -> GraspFile:
     except Exception as err:  # pyarrow raises several types for damaged files
         raise GraspFileError(f"{path}: cannot read as .parquet ({err})") from err
     names = list(table.column_names)
-    n, index, mu_col = _csv_layout(path, names, 1)
+    layout = _csv_layout(path, names, 1)
     try:
         cols = np.stack([table.column(j).to_numpy() for j in range(len(names))], axis=1)
     except Exception as err:
         raise GraspFileError(f"{path}: columns must be numbers without nulls ({err})") from err
     cols = _float_array(path, "columns", cols)
-    grasp = cols[:, index]  # (k, n, 2, 3)
+    grasp = cols[:, layout.index]  # (k, n, 2, 3)
     meta = table.schema.metadata or {}
-    com = None
+    com = cols[:, layout.com] if layout.com is not None else None
+    if b"com" in meta and com is not None:
+        raise GraspFileError(f"{path}: both com columns and a com in the metadata: keep one")
     if b"com" in meta:
         try:
             com = _float_array(path, "com", json.loads(meta[b"com"]))
         except ValueError as err:
             raise GraspFileError(f"{path}: metadata 'com' is not a JSON list of 3 numbers") from err
-    mu = cols[:, mu_col] if mu_col is not None else None
+    mu = cols[:, layout.mu] if layout.mu is not None else None
     return GraspFile(path, grasp[:, :, 0], grasp[:, :, 1], com, mu, None)
 
 
@@ -318,7 +343,8 @@ def grasp_file_info(path: str) -> GraspFileInfo:
 
             f = pq.ParquetFile(path)
             meta = f.schema_arrow.metadata or {}
-            return GraspFileInfo(path, int(f.metadata.num_rows), b"com" in meta)
+            has_com = b"com" in meta or set(_COM_COLUMNS) <= set(f.schema_arrow.names)
+            return GraspFileInfo(path, int(f.metadata.num_rows), has_com)
     except GraspFileError:
         raise
     except Exception as err:  # damaged headers: numpy, zipfile and pyarrow raise many types
@@ -330,7 +356,8 @@ def grasp_file_info(path: str) -> GraspFileInfo:
 def write_grasps(path: str, contacts, normals, com, mu: float, **extra: Any) -> None:
     """Write grasps as .npz (``contacts``, ``normals``, ``com``, ``mu``, extras), .csv or .parquet.
 
-    .csv keeps the points and normals only; .parquet adds ``mu`` and ``com`` (one for the file).
+    .csv keeps the points and normals, and a per-grasp com ``(k, 3)`` as ``comx,comy,comz``;
+    .parquet adds ``mu`` and the com (columns when per grasp, else the file's metadata).
     """
     ext = check_suffix(path, (".npz", ".csv", ".parquet"), "a grasp output")
     if ext == ".npz":
@@ -342,13 +369,19 @@ def write_grasps(path: str, contacts, normals, com, mu: float, **extra: Any) -> 
     k, n, _ = contacts.shape
     header = [f"{c}{i}{a}" for i in range(n) for c in "pn" for a in "xyz"]
     table = np.concatenate([contacts, normals], axis=-1).reshape(k, 6 * n)
+    com = np.asarray(com, dtype=np.float64)
+    if com.ndim == 2:
+        header += list(_COM_COLUMNS)
+        table = np.concatenate([table, com.reshape(k, 3)], axis=1)
     if ext == ".parquet":
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         cols = {name: table[:, j] for j, name in enumerate(header)}
         cols["mu"] = np.broadcast_to(np.asarray(mu, dtype=np.float64), (k,))
-        t = pa.table(cols).replace_schema_metadata({"com": json.dumps(np.ravel(com).tolist())})
+        t = pa.table(cols)
+        if com.ndim == 1:
+            t = t.replace_schema_metadata({"com": json.dumps(com.tolist())})
         atomic_write(path, lambda fh: pq.write_table(t, fh))
         return
 

@@ -152,14 +152,95 @@ def test_cli_folder_glob_and_errors(inputs, single, banana, tmp_path, capsys):
     assert "broken.npz" in err and "not an .npz" in err and len(err.splitlines()) == 1
     table = dataset.read_results(out2)
     assert table.num_rows == 44
-    # Soft fingers are scored one file at a time: refused in one line before any work.
+    # A bad --torsion is refused in one line before any work.
     out3 = str(tmp_path / "cli3")
-    soft = ["--contact-model", "soft", "--torsion", "0.01"]
+    soft = ["--contact-model", "soft", "--torsion", "-1"]
     assert cli.main(["score", pattern, "--com", *com, "-o", out3, "--quiet", *soft]) == 2
-    assert "hard fingers only" in capsys.readouterr().err and not os.path.exists(out3)
+    assert "--torsion" in capsys.readouterr().err and not os.path.exists(out3)
     # No centre of mass anywhere (.csv files hold none): an error naming the file.
     with pytest.raises(dataset.DatasetError, match=r"g1\.csv: no centre of mass"):
         dataset.score_dataset(inputs[1], tmp_path / "nocom", block_size=BLOCK)
+
+
+def _single_run(path, tmp_path, *options) -> tuple[np.ndarray, np.ndarray]:
+    """``jaxgws score PATH OPTIONS --chunk 8`` in this process: ``(q, force_closure)``."""
+    target = str(tmp_path / f"single_{len(os.listdir(tmp_path))}.npz")
+    args = ["score", path, *map(str, options), "--chunk", str(BLOCK), "-o", target, "--quiet"]
+    assert cli.main(args) == 0
+    with np.load(target) as d:
+        return d["q"], d["force_closure"]
+
+
+def test_soft_fingers_and_a_com_per_row(inputs, banana, tmp_path):
+    """Soft fingers, and one Parquet file of two objects with a com column per row, each against
+    the single-process run of its own rows."""
+    soft = ("--contact-model", "soft", "--torsion", 0.01)
+    out = tmp_path / "soft"
+    dataset.score_dataset(inputs[:1], out, com=banana.com, contact_model="soft", torsion=0.01,
+                          block_size=BLOCK)  # fmt: skip
+    single = {inputs[0]: _single_run(inputs[0], tmp_path, "--com", *banana.com, *soft)}
+    _check_against(dataset.read_results(out), single, inputs[:1])
+    # Two objects in one file: banana grasps, then drill grasps, each with its own com.
+    drill = load_mesh("035_power_drill")
+    parts = [(sample_grasps(m, 3, 12, method="antipodal", seed=60 + i), m.com)
+             for i, m in enumerate((banana, drill))]  # fmt: skip
+    mixed = str(tmp_path / "two_objects.parquet")
+    contacts, normals = (
+        np.concatenate([getattr(g, f) for g, _ in parts]) for f in ("contacts", "normals")
+    )
+    coms = np.concatenate([np.broadcast_to(c, (12, 3)) for _, c in parts])
+    write_grasps(mixed, contacts, normals, coms, MU)
+    out = tmp_path / "mixed"
+    dataset.score_dataset(mixed, out, block_size=BLOCK)
+    q = dataset.read_results(out).column("q").to_numpy()
+    for i, (g, c) in enumerate(parts):
+        alone = str(tmp_path / f"object{i}.npz")
+        write_grasps(alone, g.contacts, g.normals, c, MU)
+        ref, _ = _single_run(alone, tmp_path)
+        np.testing.assert_allclose(q[12 * i : 12 * (i + 1)], ref, rtol=1e-9, atol=1e-15)
+
+
+def test_sample_and_score_in_one_run(banana, tmp_path, capsys):
+    """``sample=`` draws each block's grasps where it is scored: the result holds the grasps, they
+    are the sampler's for the block's stream, Q is the single-process Q of those grasps with the
+    mesh's com, and a resumed block samples the same grasps again."""
+    spec = dataset.Sampling(count=20, contacts=3, seed=7)
+    out = tmp_path / "sampled"
+    s = dataset.score_dataset(["011_banana"], out, sample=spec, block_size=BLOCK)
+    assert (s.rows, s.computed) == (20, 3)
+    table = dataset.read_results(out)
+    cols = [f"{k}{i}{a}" for i in range(3) for k in "pn" for a in "xyz"]
+    grasp = np.stack([table.column(c).to_numpy() for c in cols], axis=1).reshape(20, 3, 2, 3)
+    first = sample_grasps(
+        banana, 3, BLOCK, method="antipodal", seed=spec.block_rng("011_banana", 0)
+    )
+    np.testing.assert_array_equal(grasp[:BLOCK, :, 0], first.contacts)
+    np.testing.assert_array_equal(grasp[:BLOCK, :, 1], first.normals)
+    path = str(tmp_path / "sampled.npz")
+    write_grasps(path, grasp[:, :, 0], grasp[:, :, 1], banana.com, MU)
+    ref_q, ref_fc = _single_run(path, tmp_path)
+    np.testing.assert_allclose(table.column("q").to_numpy(), ref_q, rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(table.column("force_closure").to_numpy(), ref_fc)
+    # A lost part is sampled again identically; the command line resumes the same run.
+    part = sorted(p for p in os.listdir(out) if p.startswith("part-"))[1]
+    before = (out / part).read_bytes()
+    os.remove(out / part)
+    args = ["score", "011_banana", "--sample", 20, "--contacts", 3, "--seed", 7, "--chunk", BLOCK]
+    args = [*map(str, args), "-o", str(out), "--resume", "--quiet"]
+    assert cli.main(args) == 0
+    assert (out / part).read_bytes() == before
+    # User errors: one line, exit status 2, nothing written.
+    for extra, words in (
+        (["--sample", "0"], "--sample must be"),
+        (["--sample", "5", "--contacts", "1"], "--contacts must be"),
+        (["--sample", "5", "--mesh", "011_banana"], "drop --mesh"),
+    ):
+        bad = str(tmp_path / "bad")
+        assert cli.main(["score", "011_banana", *extra, "-o", bad, "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and len(err.splitlines()) == 1 and not os.path.exists(bad)
+    with pytest.raises(ValueError, match="nor a bundled object"):
+        dataset.score_dataset(["no_such_object"], tmp_path / "x", sample=spec)
 
 
 def test_inputs_and_options_are_checked(inputs, tmp_path):
@@ -176,6 +257,10 @@ def test_inputs_and_options_are_checked(inputs, tmp_path):
         ({"workers": 2}, "workers"),
         ({"mu": -1.0}, "mu"),
         ({"com": [0.0, 1.0]}, "com"),
+        ({"contact_model": "sticky"}, "contact_model"),
+        ({"torsion": 0.01}, "torsion"),
+        ({"sample": dataset.Sampling(count=0)}, "sample.count"),
+        ({"sample": dataset.Sampling(count=5, method="grid")}, "sample.method"),
     ):
         with pytest.raises(ValueError, match=name):
             dataset.score_dataset(inputs, tmp_path / "x", **kwargs)
@@ -243,3 +328,31 @@ def test_ray_two_workers_kill_and_corrupt_file(ray_cluster, inputs, single, bana
     s = json.loads(summary.read_text())
     assert (s["rows"], s["computed"], s["reused"], s["engine"]) == (44, 0, 7, "ray")
     _check_against(dataset.read_results(out), single, inputs)
+
+
+def test_com_columns_are_read_and_checked(tmp_path):
+    """A com per grasp round-trips through .csv and .parquet; half a com or two coms are errors."""
+    from jaxgws.io import GraspFileError, grasp_file_info, read_grasps
+
+    rng = np.random.default_rng(3)
+    contacts, normals = rng.normal(size=(2, 5, 2, 3))
+    com = rng.normal(size=(5, 3))
+    for ext in ("csv", "parquet"):
+        path = str(tmp_path / f"g.{ext}")
+        write_grasps(path, contacts, normals, com, MU)
+        np.testing.assert_array_equal(read_grasps(path).com, com)
+        assert grasp_file_info(path).has_com
+    half = tmp_path / "half.csv"
+    lines = (tmp_path / "g.csv").read_text().splitlines()
+    half.write_text("\n".join(line.rsplit(",", 1)[0] for line in lines) + "\n")
+    with pytest.raises(
+        GraspFileError, match=r"half\.csv: line 1: the header lacks column\(s\) comz"
+    ):
+        read_grasps(str(half))
+    import pyarrow.parquet as pq
+
+    both = str(tmp_path / "both.parquet")
+    table = pq.read_table(str(tmp_path / "g.parquet"))
+    pq.write_table(table.replace_schema_metadata({"com": "[0, 0, 0]"}), both)
+    with pytest.raises(GraspFileError, match="both com columns and a com in the metadata"):
+        read_grasps(both)

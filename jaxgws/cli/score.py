@@ -2,8 +2,8 @@
 
 One file is scored in chunks of ``--chunk`` grasps, each kept in ``OUTPUT.partial/`` as it
 finishes (:mod:`jaxgws.cli.chunks`), so ``--resume`` continues an interrupted run. Several files,
-folders or patterns (or ``--engine``) make a dataset run: :func:`jaxgws.dataset.score_dataset`
-into a Parquet folder. ``--method`` picks the exact solver or one of the seed paper's baselines,
+folders or patterns (or ``--engine``, or ``--sample`` on meshes) make a dataset run:
+:func:`jaxgws.dataset.score_dataset` into a Parquet folder. ``--method`` picks the exact solver or one of the seed paper's baselines,
 each called through its own function.
 """
 
@@ -34,6 +34,7 @@ from jaxgws.cli.common import (
     CliError,
     Command,
     add_contact_model,
+    add_contacts,
     add_cpu_devices,
     check_object_args,
     check_output,
@@ -46,6 +47,7 @@ from jaxgws.cli.common import (
     setup_devices,
     setup_jax,
 )
+from jaxgws.dataset.plan import SAMPLERS, Sampling
 from jaxgws.io import (
     RESULT_SUFFIXES,
     atomic_write,
@@ -100,6 +102,16 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="dataset runs: this process (local, the default) or Ray (pip install 'jaxgws[ray]')",
     )
     p.add_argument("--address", help="Ray cluster to join (default: start one on this machine)")
+    p.add_argument(
+        "--sample",
+        type=int,
+        metavar="COUNT",
+        help="dataset runs: the inputs are meshes (bundled ids or mesh files); sample COUNT grasps "
+        "on each and score them in the same run (see --contacts, --sampler, --seed)",
+    )
+    add_contacts(p)
+    p.add_argument("--sampler", choices=SAMPLERS, default="antipodal", help="with --sample")
+    p.add_argument("--seed", type=int, default=0, help="with --sample: the run's seed")
     p.add_argument("--workers", type=int, help="Ray actors (default: one per GPU, else per core)")
 
 
@@ -385,28 +397,36 @@ def is_dataset_run(args: argparse.Namespace) -> bool:
     return (
         len(args.grasps) > 1
         or args.engine is not None
+        or args.sample is not None
         or os.path.isdir(first)
         or (not os.path.exists(first) and glob.has_magic(first))
     )
 
 
-def _check_dataset_run(args: argparse.Namespace) -> str:
-    """The options a dataset run refuses; returns the engine."""
+def _check_dataset_run(args: argparse.Namespace) -> Sampling | None:
+    """The options a dataset run refuses, checked before any work; the sampling of ``--sample``."""
     if args.method != "exact":
         raise CliError(f"--method {args.method} scores one file at a time; give one input file")
-    if contact_model_args(args)[0] != "hard":
-        raise CliError(
-            "dataset runs score hard fingers only; score soft fingers one file at a time"
-        )
     check_object_args(args)
-    return args.engine or "local"
+    if args.sample is None:
+        return None
+    if args.mesh is not None or args.torque_scale == "mesh":
+        raise CliError("with --sample the inputs are the meshes: drop --mesh / --torque-scale mesh")
+    try:
+        return Sampling(args.sample, args.contacts, args.sampler, args.seed).check()
+    except ValueError as err:  # name the option, not the field
+        raise CliError(
+            str(err).replace("sample.count", "--sample").replace("sample.", "--")
+        ) from err
 
 
 def run_dataset(args: argparse.Namespace) -> int:
     """Several inputs or ``--engine``: :func:`jaxgws.dataset.score_dataset` into a folder."""
     from jaxgws.dataset import DatasetError, score_dataset
 
-    engine = _check_dataset_run(args)
+    sample = _check_dataset_run(args)
+    model, torsion = contact_model_args(args)
+    engine = args.engine or "local"
     if engine == "local":
         setup_devices(args)
     obj = object_args(args)
@@ -419,6 +439,9 @@ def run_dataset(args: argparse.Namespace) -> int:
             com=obj.com,
             norm=args.norm,
             torque_scale=obj.torque_scale,
+            contact_model=model,
+            torsion=torsion,
+            sample=sample,
             engine=engine,
             address=args.address,
             workers=args.workers,

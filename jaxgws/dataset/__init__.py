@@ -1,9 +1,11 @@
-"""Scoring grasp datasets: many files, in this process or over a Ray cluster, resumable.
+"""Scoring grasp datasets: many files (or meshes sampled in the run), here or on Ray, resumable.
 
 :func:`score_dataset` takes grasp files (paths, directories, glob patterns; the formats of
 :mod:`jaxgws.io`) and writes a Parquet dataset: a folder of ``part-*.parquet`` files
 with one row per grasp, columns ``file`` (the input path as given), ``row`` (the grasp's index in
-its file), ``q`` and ``force_closure``.
+its file), ``q`` and ``force_closure``. With ``sample`` (a :class:`Sampling`) the inputs are
+meshes instead, each block's grasps are sampled where it is scored
+(:mod:`jaxgws.dataset.sources`), and the rows carry the grasps as well.
 
 Work is cut into blocks of ``block_size`` rows of one file. Each block is read, scored with
 :func:`jaxgws.quality` and written to its own part file under a name fixed by the file
@@ -39,10 +41,12 @@ from jaxgws.dataset.plan import (
     DONE,
     ENGINES,
     MANIFEST,
+    MESH_SUFFIXES,
     Block,
     BlockDone,
     DatasetError,
     DatasetSummary,
+    Sampling,
     ScoreOptions,
     expand_inputs,
     file_record,
@@ -50,7 +54,9 @@ from jaxgws.dataset.plan import (
     prepare_output,
 )
 from jaxgws.dataset.ray_engine import run_ray
+from jaxgws.geometry.mesh import bundled_objects
 from jaxgws.io import GraspFileError, grasp_file_info, have_pyarrow
+from jaxgws.solver.norms import ContactModel, Norm, as_contact_model, as_norm
 
 # --------------------------------------------------------------------------- progress
 
@@ -106,8 +112,11 @@ def score_dataset(
     *,
     mu: float | None = None,
     com: Sequence[float] | None = None,
-    norm: str = "linf",
+    norm: str | Norm = "linf",
     torque_scale: float = 1.0,
+    contact_model: str | ContactModel = "hard",
+    torsion: float = 0.0,
+    sample: Sampling | None = None,
     engine: str = "local",
     address: str | None = None,
     workers: int | None = None,
@@ -120,12 +129,17 @@ def score_dataset(
 
     Args:
       inputs: grasp files, directories of them, or glob patterns (``.npz``, ``.npy``, ``.csv``,
-        ``.parquet``; see :mod:`jaxgws.io`).
+        ``.parquet``; see :mod:`jaxgws.io`). With ``sample``: meshes (bundled ids, mesh files,
+        directories of them, patterns).
       output: the result folder (created): ``part-*.parquet`` files with columns ``file``,
-        ``row``, ``q``, ``force_closure``; read it with :func:`read_results`.
+        ``row``, ``q``, ``force_closure`` (and, with ``sample``, the grasps as the grasp-file
+        columns ``p0x .. n{n-1}z``); read it with :func:`read_results`.
       mu, com: override the files' friction coefficient / centre of mass (a file without a com
-        needs ``com``); ``mu`` defaults to the file's, else 0.3.
-      norm, torque_scale: as for :func:`jaxgws.quality`.
+        needs ``com``; a sampled mesh's com is its own); ``mu`` defaults to the file's, else 0.3.
+      norm, torque_scale, contact_model, torsion: as for :func:`jaxgws.quality`.
+      sample: sample :class:`Sampling` ``.count`` grasps on each input mesh and score them in
+        the same run (blocks are sampled where they are scored, reproducibly: see
+        :mod:`jaxgws.dataset.sources`).
       engine: ``"local"`` (this process, its JAX devices) or ``"ray"`` (see the module docs).
       address: Ray cluster to join (``"auto"``, ``"ray://head:10001"``); None starts a local one.
       workers: Ray actors (default: one per GPU of the cluster, else one per CPU core).
@@ -141,12 +155,28 @@ def score_dataset(
       missing).
     """
     t0 = time.perf_counter()
-    com = _check_options(engine, norm, block_size, address, workers, mu, torque_scale, com)
+    com = _check_options(engine, block_size, address, workers, mu, torque_scale, com)
+    model, torsion = _contact_model(contact_model, torsion)
+    sample = None if sample is None else _as_sampling(sample)
     output = os.fspath(output)
-    paths = expand_inputs(inputs)
-    rows, errors = _plan_files(paths, com)
+    if sample is None:
+        paths = expand_inputs(inputs)
+        rows, errors = _plan_files(paths, com)
+    else:
+        paths = expand_inputs(inputs, MESH_SUFFIXES, bundled_objects())
+        rows, errors = _plan_meshes(paths, sample.count)
     blocks = plan_blocks(rows, paths, int(block_size))
-    options = ScoreOptions(norm, float(torque_scale), mu, com, bool(float32), _default_cache_dir())
+    options = ScoreOptions(
+        norm=as_norm(norm).name,
+        torque_scale=float(torque_scale),
+        mu=mu,
+        com=com,
+        float32=bool(float32),
+        cache_dir=_default_cache_dir(),
+        contact_model=model,
+        torsion=torsion,
+        sampling=sample,
+    )
     manifest = {
         "options": options.manifest(),
         "block_size": int(block_size),
@@ -170,12 +200,10 @@ def score_dataset(
     return DatasetSummary(output, tuple(paths), *rows_fc, tally.computed, reused, elapsed, engine)
 
 
-def _check_options(engine, norm, block_size, address, workers, mu, torque_scale, com):
+def _check_options(engine, block_size, address, workers, mu, torque_scale, com):
     """Raise ``ValueError`` for a bad option or a missing dependency; ``com`` as a tuple."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {list(ENGINES)}, got {engine!r}")
-    if norm not in ("linf", "l1"):
-        raise ValueError(f"norm must be 'linf' or 'l1', got {norm!r}")
     if int(block_size) != block_size or block_size < 1:
         raise ValueError(f"block_size must be a positive integer, got {block_size!r}")
     if workers is not None and (int(workers) != workers or workers < 1):
@@ -202,6 +230,35 @@ def _check_options(engine, norm, block_size, address, workers, mu, torque_scale,
                 f"engine='ray' needs Ray Data: pip install 'jaxgws[ray]' ({err})"
             ) from err
     return com
+
+
+def _contact_model(contact_model, torsion) -> tuple[str, float]:
+    """``(name, torsion)`` checked: a soft finger's torsion, none for a hard one."""
+    model = as_contact_model(contact_model)
+    if not (np.isfinite(torsion) and torsion >= 0):
+        raise ValueError(f"torsion must be finite and >= 0, got {torsion!r}")
+    if model.name == "hard" and torsion != 0:
+        raise ValueError("torsion is for soft fingers: pass contact_model='soft'")
+    return model.name, float(torsion)
+
+
+def _as_sampling(sample) -> Sampling:
+    if not isinstance(sample, Sampling):
+        raise TypeError(f"sample must be a jaxgws.dataset.Sampling, got {type(sample).__name__}")
+    return sample.check()
+
+
+def _plan_meshes(paths: list[str], count: int) -> tuple[list[int], dict[str, str]]:
+    """``count`` rows per mesh that loads; a mesh that does not gets 0 rows and an error."""
+    from jaxgws.geometry.mesh import load_mesh
+
+    errors: dict[str, str] = {}
+    for p in paths:
+        try:
+            load_mesh(p)
+        except ValueError as err:
+            errors[p] = f"{p}: {err}" if p not in str(err) else str(err)
+    return [0 if p in errors else count for p in paths], errors
 
 
 def _plan_files(paths: list[str], com) -> tuple[list[int], dict[str, str]]:
@@ -279,6 +336,7 @@ __all__ = [
     "BlockDone",
     "DatasetError",
     "DatasetSummary",
+    "Sampling",
     "ScoreOptions",
     "expand_inputs",
     "plan_blocks",

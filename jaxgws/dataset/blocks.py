@@ -1,4 +1,4 @@
-"""One block's work, the same in this process and in a Ray actor: read, score, write a part."""
+"""One block's work, the same in this process and in a Ray actor: read (or sample), score, write."""
 
 from __future__ import annotations
 
@@ -9,11 +9,8 @@ from collections.abc import Callable
 import numpy as np
 
 from jaxgws.dataset.plan import Block, BlockDone, ScoreOptions
-from jaxgws.io import (
-    GraspFile,
-    GraspFileError,
-    read_grasps,
-)
+from jaxgws.dataset.sources import source_for
+from jaxgws.io import GraspFileError
 
 
 def _atomic_parquet(folder: str, name: str, table) -> None:
@@ -29,59 +26,20 @@ def _atomic_parquet(folder: str, name: str, table) -> None:
             os.remove(tmp)
 
 
-class Reader:
-    """Reads grasp files for a worker, keeping the last one: a worker's blocks come in file order."""
-
-    def __init__(self) -> None:
-        self._path: str | None = None
-        self._file: GraspFile | None = None
-
-    def __call__(self, path: str) -> GraspFile:
-        if path != self._path:
-            self._path, self._file = None, None  # a failed read leaves nothing stale
-            self._file = read_grasps(path)
-            self._path = path
-        assert self._file is not None
-        return self._file
-
-
-def _inputs_of(g: GraspFile, block: Block, options: ScoreOptions):
-    """The block's ``contacts, normals (b, n, 3), com (b, 3), mu (b,)`` host arrays."""
-    s = slice(block.start, block.stop)
-    b = block.stop - block.start
-    if options.com is not None:
-        com = np.asarray(options.com, dtype=np.float64)
-    elif g.com is not None:
-        com = g.com if g.com.ndim == 1 else g.com[s]
-    else:
-        raise GraspFileError(f"{g.path}: no centre of mass in the file: give com (or a mesh)")
-    if options.mu is not None:
-        mu = np.asarray(options.mu, dtype=np.float64)
-    elif g.mu is not None:
-        mu = g.mu if g.mu.ndim == 0 else g.mu[s]
-    else:
-        mu = np.asarray(0.3)
-    return (
-        g.contacts[s],
-        g.normals[s],
-        np.broadcast_to(com, (b, 3)),
-        np.broadcast_to(mu, (b,)).astype(np.float64),
-    )
-
-
 def score_block(
     block: Block,
     path: str,
     name: str,
     folder: str,
     options: ScoreOptions,
-    reader: Callable,
+    source: Callable,
     size: int,
 ) -> BlockDone:
-    """Read, score and write one block; a file that cannot be read is returned as ``error``.
+    """Read (or sample), score and write one block; an unreadable input is returned as ``error``.
 
-    ``path`` is read; ``name`` (the path as the user gave it) goes in the ``file`` column; the
-    solver sees ``size`` rows (the block size) whatever the block's length.
+    ``source(path, block)`` gives the block's :class:`~jaxgws.dataset.sources.BlockInputs`;
+    ``name`` (the input as the user gave it) goes in the ``file`` column; the solver sees ``size``
+    rows (the block size) whatever the block's length.
     """
     import pyarrow as pa
 
@@ -89,17 +47,22 @@ def score_block(
 
     t = time.perf_counter()
     try:
-        g = reader(path)
-        if len(g.contacts) < block.stop:
-            raise GraspFileError(f"{path}: holds {len(g.contacts)} grasps, fewer than planned")
-        contacts, normals, com, mu = _inputs_of(g, block, options)
+        x = source(path, block)
     except GraspFileError as err:
         return BlockDone(block.part, 0, 0, time.perf_counter() - t, os.getpid(), str(err))
     # Short blocks (a file's last) repeat rows up to the full size: one compiled program serves all.
     rows = block.stop - block.start
     pad = np.arange(max(rows, size)) % rows
-    contacts, normals, com, mu = (x[pad] for x in (contacts, normals, com, mu))
-    r = quality(contacts, normals, com, mu=mu, norm=options.norm, torque_scale=options.torque_scale)
+    r = quality(
+        x.contacts[pad],
+        x.normals[pad],
+        x.com[pad],
+        mu=x.mu[pad],
+        norm=options.norm,
+        torque_scale=options.torque_scale,
+        contact_model=options.contact_model,
+        torsion=options.torsion,
+    )
     q = np.asarray(r.q, dtype=np.float64)[:rows]
     fc = np.asarray(r.force_closure, dtype=bool)[:rows]
     table = pa.table(
@@ -108,6 +71,7 @@ def score_block(
             "row": np.arange(block.start, block.stop, dtype=np.int64),
             "q": q,
             "force_closure": fc,
+            **x.columns,
         }
     )
     _atomic_parquet(folder, block.part, table)
@@ -129,6 +93,6 @@ def setup_worker_jax(options: ScoreOptions, cpu_devices: int | None = None) -> N
 
 
 def run_local(todo, paths, output, options, report, size) -> None:
-    reader = Reader()
+    source = source_for(options)
     for b in todo:
-        report(score_block(b, paths[b.file], paths[b.file], output, options, reader, size))
+        report(score_block(b, paths[b.file], paths[b.file], output, options, source, size))

@@ -11,9 +11,12 @@ import glob
 import hashlib
 import json
 import os
+import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
+
+import numpy as np
 
 from jaxgws.io import (
     GRASP_SUFFIXES,
@@ -75,6 +78,38 @@ class DatasetSummary(NamedTuple):
     engine: str
 
 
+SAMPLERS = ("antipodal", "uniform")
+
+
+@dataclass(frozen=True)
+class Sampling:
+    """Grasps sampled on each input mesh in the run itself, instead of read from grasp files.
+
+    Attributes:
+      count: grasps per mesh; contacts: contacts per grasp; method: ``"antipodal"`` or
+        ``"uniform"`` (:func:`jaxgws.geometry.sampling.sample_grasps`); seed: the run's seed.
+    """
+
+    count: int
+    contacts: int = 4
+    method: str = "antipodal"
+    seed: int = 0
+
+    def check(self) -> Sampling:
+        """``ValueError`` naming the field out of range; else ``self`` with plain ints."""
+        for name, low in (("count", 1), ("contacts", 2), ("seed", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < low:
+                raise ValueError(f"sample.{name} must be an integer >= {low}, got {value!r}")
+        if self.method not in SAMPLERS:
+            raise ValueError(f"sample.method must be one of {list(SAMPLERS)}, got {self.method!r}")
+        return Sampling(int(self.count), int(self.contacts), self.method, int(self.seed))
+
+    def block_rng(self, name: str, start: int) -> np.random.Generator:
+        """The random stream of the block of mesh ``name`` that starts at row ``start``."""
+        return np.random.default_rng([self.seed, zlib.crc32(name.encode()), start])
+
+
 @dataclass(frozen=True)
 class ScoreOptions:
     """What every block is scored with (sent to each worker)."""
@@ -82,9 +117,12 @@ class ScoreOptions:
     norm: str = "linf"
     torque_scale: float = 1.0
     mu: float | None = None  # None: the file's mu, else 0.3
-    com: tuple[float, float, float] | None = None  # None: the file's com
+    com: tuple[float, float, float] | None = None  # None: the file's (or mesh's) com
     float32: bool = False
     cache_dir: str = ""  # persistent XLA compilation cache for the workers ("" for none)
+    contact_model: str = "hard"
+    torsion: float = 0.0
+    sampling: Sampling | None = None  # None: the inputs are grasp files
 
     def manifest(self) -> dict[str, Any]:
         return {
@@ -93,31 +131,44 @@ class ScoreOptions:
             "mu": self.mu,
             "com": list(self.com) if self.com is not None else None,
             "float32": self.float32,
+            "contact_model": self.contact_model,
+            "torsion": self.torsion,
+            "sample": None if self.sampling is None else asdict(self.sampling),
         }
 
 
 # --------------------------------------------------------------------------- inputs and plan
 
 
-def expand_inputs(inputs: str | os.PathLike | Sequence[str | os.PathLike]) -> list[str]:
-    """Grasp files named by paths, directories (their grasp files, sorted) and glob patterns.
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+
+
+def expand_inputs(
+    inputs: str | os.PathLike | Sequence[str | os.PathLike],
+    suffixes: tuple[str, ...] = GRASP_SUFFIXES,
+    names: Sequence[str] = (),
+) -> list[str]:
+    """Input files named by paths, directories (their files with ``suffixes``, sorted) and glob
+    patterns; an item in ``names`` (the bundled meshes, say) is kept as it is.
 
     Order is kept and repeats are dropped; raises ``ValueError`` for a name that matches nothing.
     """
     items = [inputs] if isinstance(inputs, (str, os.PathLike)) else list(inputs)
     if not items:
-        raise ValueError("inputs: no grasp files given")
+        raise ValueError("inputs: no input files given")
     files: list[str] = []
     for item in map(os.fspath, items):
-        if os.path.isdir(item):
+        if item in names and not os.path.exists(item):
+            found = [item]
+        elif os.path.isdir(item):
             found = sorted(
                 os.path.join(item, f)
                 for f in os.listdir(item)
-                if os.path.splitext(f)[1].lower() in GRASP_SUFFIXES
+                if os.path.splitext(f)[1].lower() in suffixes
                 and os.path.isfile(os.path.join(item, f))
             )
             if not found:
-                raise ValueError(f"inputs: {item} holds no {'/'.join(GRASP_SUFFIXES)} files")
+                raise ValueError(f"inputs: {item} holds no {'/'.join(suffixes)} files")
         elif os.path.exists(item):
             found = [item]
         elif glob.has_magic(item):
@@ -125,7 +176,8 @@ def expand_inputs(inputs: str | os.PathLike | Sequence[str | os.PathLike]) -> li
             if not found:
                 raise ValueError(f"inputs: the pattern {item!r} matches no file")
         else:
-            raise ValueError(f"inputs: {item}: no such file or directory")
+            also = " (nor a bundled object id)" if names else ""
+            raise ValueError(f"inputs: {item}: no such file or directory{also}")
         files += [f for f in found if f not in files]
     return files
 
@@ -147,9 +199,17 @@ def plan_blocks(rows: Sequence[int], paths: Sequence[str], block_size: int) -> l
 
 
 def file_record(path: str) -> dict[str, Any]:
+    """What identifies an input between runs: its path, size and time (a bundled mesh: its id)."""
+    if not os.path.exists(path):
+        return {"path": path, "abspath": path, "bytes": 0, "mtime_ns": 0}
     st = os.stat(path)
     return {"path": path, "abspath": os.path.abspath(path), "bytes": st.st_size,
             "mtime_ns": st.st_mtime_ns}  # fmt: skip
+
+
+def worker_path(path: str) -> str:
+    """The path a worker opens (absolute: Ray workers run elsewhere); a bundled id as it is."""
+    return os.path.abspath(path) if os.path.exists(path) else path
 
 
 def _resumable_parts(output: str, manifest: dict[str, Any], resume: bool, blocks) -> set[str]:

@@ -11,8 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from jaxgws.dataset.blocks import Reader, score_block, setup_worker_jax
-from jaxgws.dataset.plan import Block, BlockDone, ScoreOptions
+from jaxgws.dataset.blocks import score_block, setup_worker_jax
+from jaxgws.dataset.plan import Block, BlockDone, ScoreOptions, worker_path
+from jaxgws.dataset.sources import source_for
 
 
 class _BlockScorer:
@@ -30,7 +31,7 @@ class _BlockScorer:
         setup_worker_jax(options, devices)
         self.size = size
         self.paths, self.names, self.folder, self.options = paths, names, folder, options
-        self.reader = Reader()
+        self.source = source_for(options)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         done = [
@@ -40,7 +41,7 @@ class _BlockScorer:
                 self.names[int(f)],
                 self.folder,
                 self.options,
-                self.reader,
+                self.source,
                 self.size,
             )
             for f, s, e, p in zip(
@@ -92,7 +93,7 @@ def run_ray(todo, paths, output, options, report, address, workers, block_size) 
         scored = ds.map_batches(
             _BlockScorer,
             fn_constructor_kwargs={
-                "paths": [os.path.abspath(p) for p in paths],
+                "paths": [worker_path(p) for p in paths],
                 "names": list(paths),
                 "folder": os.path.abspath(output),
                 "options": options,
