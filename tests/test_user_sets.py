@@ -1,5 +1,6 @@
-"""The exact solver on certified sets of the grasps users score: antipodal, two-contact soft fingers
-(parallel jaw), L1, torque scale 1e-3 and 10 (``tests/data/make_sets.py``, README there)."""
+"""The exact solver on certified sets of the grasps users score: antipodal, soft fingers (two: a
+parallel jaw; three and four), L1, torque scale 1e-3 and 10 (``tests/data/make_sets.py``, README
+there)."""
 
 import jax
 import numpy as np
@@ -14,7 +15,12 @@ SETS = [
     "035_power_drill_n4_l1_ts1_antipodal",
     "011_banana_n3_linf_ts0.001_antipodal",
     "035_power_drill_n4_linf_ts10_antipodal",
+    "011_banana_n3_linf_ts1_soft",
+    "021_bleach_cleanser_n4_l1_ts1_soft",
 ]
+# Soft L1 with 4 contacts in float64 is test_polish's program (sugar box), in float32 a program of
+# its own (~11 s to compile on one core): its float32 flags were checked once, not in the suite.
+FLOAT32_SETS = [name for name in SETS if name != "021_bleach_cleanser_n4_l1_ts1_soft"]
 
 
 # Certified grasps scored in the same batch as a set (one program): three antipodal drill grasps
@@ -54,11 +60,14 @@ def _check_accuracy(q: np.ndarray, d: dict) -> None:
     k = len(d["q_upper"])
     fc, nonfc = q[:k], q[k:]
     assert np.all(fc >= d["q_lower"] * (1 - 1e-9)), "q below the certified lower bound"
-    # Error: distance outside the certified bracket (brackets close to 3e-8 .. 1e-6, README).
+    # q >= Q, so the error (q - Q)/Q lies between (q - upper)/upper and (q - lower)/lower, which
+    # differ by the bracket's gap (3e-8 .. 1e-6, README): the median is checked on the first (a
+    # failure proves an error), 1e-3 and 1e-2 on the second (a pass proves them).
     rel = np.maximum(fc - d["q_upper"], 0.0) / d["q_upper"]
+    most = (fc - d["q_lower"]) / d["q_lower"]
     assert np.median(rel) <= 1e-6, f"median relative error {np.median(rel):.2e}"
-    assert np.mean(rel <= 1e-3) >= 0.995, f"{np.sum(rel > 1e-3)} beyond 1e-3"
-    assert rel.max() <= 1e-2, f"max relative error {rel.max():.2e}"
+    assert np.mean(most <= 1e-3) >= 0.995, f"{np.sum(most > 1e-3)} maybe beyond 1e-3"
+    assert most.max() <= 1e-2, f"max relative error up to {most.max():.2e}"
     assert np.all(nonfc == 0.0), "a grasp that is not force closure got Q > 0"
 
 
@@ -71,7 +80,7 @@ def test_user_sets_float64(name):
     assert np.all(np.asarray(res.force_closure) == (np.arange(len(res.q)) < k))
 
 
-@pytest.mark.parametrize("name", SETS)
+@pytest.mark.parametrize("name", FLOAT32_SETS)
 def test_user_sets_float32_flags_match_float64(name):
     """float32 cannot resolve Q to 1e-6, but its force-closure flags are float64's."""
     d = _load(name)

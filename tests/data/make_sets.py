@@ -3,8 +3,9 @@
 Each set: antipodal candidates sampled on a bundled YCB mesh (``jaxgws.sample_grasps``, this
 script's seeds), centre of mass = the mesh's volume centroid (``load_mesh(...).com``), mu = 0.3,
 certified one at a time with ``jaxgws.reference.certified_solve`` (independent of the solver) until
-``FC`` force-closure and ``NONFC`` non-force-closure grasps are found. Force-closure grasps whose
-certified bracket did not close to ``GAP`` are skipped. The format is described in README.md.
+``FC`` force-closure and ``NONFC`` non-force-closure grasps are found, at the gap ``TOL`` (``TOLS``
+per set). Force-closure grasps whose certified bracket did not close to ``GAP`` (``GAPS``) are
+skipped. The format is described in README.md.
 
 Usage: ``python tests/data/make_sets.py [NAME ...]`` (default: every set; a few minutes each on
 one core).
@@ -31,11 +32,21 @@ HERE = pathlib.Path(__file__).resolve().parent
 MU = 0.3
 FC, NONFC = 12, 6
 GAP = 1e-7  # largest relative certified gap kept
-# Q ~ 3e-7 with torque scale 1e-3 lies near the reference's roundoff margin (1e-14 x the wrench-space
-# radius): its brackets close to 1e-7 .. 1e-6 only.
-GAPS = {"011_banana_n3_linf_ts0.001_antipodal": 1e-6}
 TOL = 3e-8  # the certified solves stop at this gap
+# Soft fingers: each cone's base is a curved ellipse that the inner polytope closes slowly (3
+# contacts: gaps 1e-7 .. 9e-7 after ~1.3 s per grasp, the 3e-8 build stopped after 75 minutes).
+SOFT_GAP, SOFT_TOL = 1e-6, 3e-7
+GAPS = {
+    # Q ~ 3e-7 with torque scale 1e-3 lies near the reference's roundoff margin (1e-14 x the
+    # wrench-space radius): its brackets close to 1e-7 .. 1e-6 only.
+    "011_banana_n3_linf_ts0.001_antipodal": 1e-6,
+    "011_banana_n3_linf_ts1_soft": SOFT_GAP,
+    "021_bleach_cleanser_n4_l1_ts1_soft": SOFT_GAP,
+}
+TOLS = {"011_banana_n3_linf_ts1_soft": SOFT_TOL, "021_bleach_cleanser_n4_l1_ts1_soft": SOFT_TOL}
 CANDIDATES = 256
+# 99% of soft banana antipodal grasps are force closure: 256 candidates held no other.
+COUNTS = {"011_banana_n3_linf_ts1_soft": 2048}
 
 # name: (object, contacts, norm, torque_scale, contact_model, torsion, sampler seed)
 SETS = {
@@ -61,6 +72,15 @@ SETS = {
         0.0,
         186,
     ),
+    "021_bleach_cleanser_n4_l1_ts1_soft": (
+        "021_bleach_cleanser",
+        4,
+        "l1",
+        1.0,
+        "soft",
+        0.01,
+        187,
+    ),
 }
 
 
@@ -68,9 +88,10 @@ def build(name: str) -> dict:
     obj, n, norm, lam, model, torsion, seed = SETS[name]
     mesh = load_mesh(obj)
     com = np.asarray(mesh.com, dtype=np.float64)
-    g = sample_grasps(mesh, n, CANDIDATES, method="antipodal", seed=seed, mu=MU)
-    fc, nonfc = [], []
-    for i in range(CANDIDATES):
+    count = COUNTS.get(name, CANDIDATES)
+    g = sample_grasps(mesh, n, count, method="antipodal", seed=seed, mu=MU)
+    fc, nonfc, skipped = [], [], 0
+    for i in range(count):
         if len(fc) >= FC and len(nonfc) >= NONFC:
             break
         s = certified_solve(
@@ -81,12 +102,19 @@ def build(name: str) -> dict:
             norm=norm,
             torque_scale=lam,
             torsion=torsion,
-            tol=TOL,
+            # Once the FC grasps are in, a coarse bracket tells FC (lower > 0) from not (upper = 0).
+            tol=TOLS.get(name, TOL) if len(fc) < FC else 0.5,
         )
         if s.upper == 0.0 and len(nonfc) < NONFC:
             nonfc.append(i)
         elif s.upper > 0 and s.upper - s.lower <= GAPS.get(name, GAP) * s.upper and len(fc) < FC:
             fc.append((i, s.lower, s.upper))
+        elif s.upper > 0 and len(fc) < FC:
+            skipped += 1
+    if skipped:
+        print(
+            f"{name}: skipped {skipped} force-closure grasps with gaps above the set's", flush=True
+        )
     idx = [i for i, _, _ in fc]
     return {
         "contacts": g.contacts[idx],
