@@ -31,11 +31,21 @@ Per object:
   (``jaxgws.paper.qhull.qhull_q``, median over ``--qhull-grasps`` of the accuracy grasps) against the exact
   solver's batched per-grasp time.
 - ``--float32``: the same accuracy grasps and throughput batch in float32.
+- antipodal pool (``--antipodal-pool``, default 1000; 0 skips it; ``--only-pool`` runs only it):
+  antipodal candidates (``sample_grasps(..., method="antipodal")``, the pool's own seed) in
+  batches of ``--batch`` until the solver finds that many force-closure grasps; each is certified
+  at ``COARSE_TOL`` on a process pool over ``--pool-cores`` and, where that bracket leaves open on
+  which side of 1e-3 or 1e-2 the excess ``(q - Q)/Q`` lies, again at ``FINE_TOL``. The solver's q
+  is ``h`` at a direction, so q >= Q: the excess lies between ``(q - upper)/upper`` and
+  ``(q - lower)/lower``. The first ``--antipodal-nonfc`` candidates the solver scores 0 are
+  certified too (a certified Q > 0 is a missed force-closure grasp).
 
 Grasps off by more than 1e-3 (or wrongly 0 / wrongly > 0) are saved to
 ``/tmp/exactq_failures.npz``.
 
-Usage: ``python benchmarks/exact_q.py`` (defaults, ~10+ min on 2 cores), ``--quick`` (smoke run).
+Usage: ``python benchmarks/exact_q.py`` (defaults, ~25 min on 2 cores, half of it the antipodal
+pool), ``--quick`` (smoke run), ``--only-pool`` (the antipodal pool alone, written to
+``benchmarks/results/antipodal_pool.md`` unless ``--out`` says otherwise).
 """
 
 from __future__ import annotations
@@ -50,6 +60,7 @@ import platform
 import subprocess
 import sys
 import time
+from typing import NamedTuple
 
 import jax
 
@@ -73,6 +84,13 @@ TORQUE_SCALE = 1.0
 TOL = 1e-8
 CONTACTS = {"011_banana": 3, "035_power_drill": 4, "021_bleach_cleanser": 5}
 MAX_BATCHES = 40  # candidate batches drawn at most per object while looking for FC grasps
+POOL_OUT = ROOT / "benchmarks" / "results" / "antipodal_pool.md"
+POOL_SEED = 18  # the antipodal pool's stream, apart from the uniform draw's
+# lower >= (1 - 3e-4) Q proves q within 1e-3 of Q wherever q <= (1 + 7e-4) Q: only grasps near or
+# beyond a threshold need the fine bracket.
+COARSE_TOL = 3e-4
+FINE_TOL = 1e-7
+THRESHOLDS = (1e-3, 1e-2)
 
 TARGETS = (
     "median relative error <= 1e-6; 99.5% within 1e-3; none beyond 1e-2; non-FC exactly 0; "
@@ -98,8 +116,21 @@ def parse(argv):
         "--device", default="", help="JAX platform to run on (cpu, gpu, ...; default: JAX's)"
     )
     p.add_argument("--no-jit", action="store_true", help="skip the jit / value_and_grad rows")
+    p.add_argument(
+        "--antipodal-pool", type=int, default=1000, help="FC antipodal grasps per object (0: none)"
+    )
+    p.add_argument(
+        "--antipodal-nonfc", type=int, default=300, help="solver-0 antipodal grasps certified"
+    )
+    p.add_argument("--only-pool", action="store_true", help="run the antipodal pool alone")
+    p.add_argument(
+        "--pool-cores",
+        type=int,
+        default=len(os.sched_getaffinity(0)),
+        help="processes certifying the pool (default: cores)",
+    )
     p.add_argument("--quick", action="store_true", help="small sizes for a smoke run")
-    p.add_argument("--out", default=str(OUT), help="Markdown result file")
+    p.add_argument("--out", default="", help="Markdown result file (default: see Usage)")
     p.add_argument("--note", default="", help="free text added to the result file")
     a = p.parse_args(argv)
     if a.quick:
@@ -109,6 +140,13 @@ def parse(argv):
         a.repeats = min(a.repeats, 2)
         a.qhull_grasps = min(a.qhull_grasps, 1)
         a.skip_qhull_n5 = True
+        a.antipodal_pool = min(a.antipodal_pool, 16)
+        a.antipodal_nonfc = min(a.antipodal_nonfc, 8)
+    if a.only_pool and a.antipodal_pool < 1:
+        p.error("--only-pool needs --antipodal-pool >= 1")
+    if a.pool_cores < 1:
+        p.error(f"--pool-cores must be >= 1, got {a.pool_cores}")
+    a.out = a.out or str(POOL_OUT if a.only_pool else OUT)
     a.objects = [o.strip() for o in a.objects.split(",") if o.strip()]
     for o in a.objects:
         if o not in CONTACTS:
@@ -204,6 +242,13 @@ def _certify_one(contacts, normals, com):
     return s.lower, s.upper, s.converged, time.perf_counter() - t0
 
 
+def _certify_at(contacts, normals, com, tol):
+    """Worker: (lower, upper, seconds) of ``certified_solve`` at relative gap ``tol``."""
+    t0 = time.perf_counter()
+    s = reference.certified_solve(contacts, normals, com, mu=MU, torque_scale=TORQUE_SCALE, tol=tol)
+    return s.lower, s.upper, time.perf_counter() - t0
+
+
 def _qhull_one(contacts, normals, com):
     """Worker: (Qhull-8 L-inf Q, seconds) for one grasp."""
     t0 = time.perf_counter()
@@ -232,6 +277,49 @@ class Worker:
             self.pool.shutdown(wait=False)
             self.pool = None
             return None
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+class Pool:
+    """The CPU references of many grasps on ``cores`` spawned processes.
+
+    When Qhull ends a worker process (see :class:`Worker`) the pool is restarted on the unfinished
+    tasks; after ``retries`` such crashes the rest run one at a time in ``worker``, where a task
+    that crashes it gives None.
+    """
+
+    def __init__(self, cores: int, worker: Worker, retries: int = 3):
+        self.cores, self.worker, self.retries = cores, worker, retries
+        self.ctx = multiprocessing.get_context("spawn")
+        self.pool = None
+
+    def _round(self, fn, tasks, todo, results) -> None:
+        if self.pool is None:
+            self.pool = concurrent.futures.ProcessPoolExecutor(self.cores, mp_context=self.ctx)
+        futures = {self.pool.submit(fn, *tasks[i]): i for i in todo}
+        concurrent.futures.wait(futures)
+        for f, i in futures.items():
+            if f.exception() is None:
+                results[i] = f.result()
+            elif not isinstance(f.exception(), concurrent.futures.process.BrokenProcessPool):
+                raise f.exception()
+        if any(results[i] is None for i in todo):
+            self.pool.shutdown(wait=False)
+            self.pool = None
+
+    def map(self, fn, tasks: list) -> list:
+        results = [None] * len(tasks)
+        todo = list(range(len(tasks)))
+        for _ in range(self.retries):
+            if todo:
+                self._round(fn, tasks, todo, results)
+                todo = [i for i in todo if results[i] is None]
+        for i in todo:
+            results[i] = self.worker.call(fn, *tasks[i])
+        return results
 
     def close(self):
         if self.pool is not None:
@@ -463,6 +551,211 @@ def run_object(name, args, failures, worker):
     return res
 
 
+def draw_antipodal(name, args):
+    """Antipodal candidates and their solver Q, batch by batch, until ``--antipodal-pool`` are FC."""
+    n = CONTACTS[name]
+    mesh = load_mesh(name, com="points")
+    com = mesh.vertices.mean(axis=0)
+    rng = np.random.default_rng([args.seed, n, POOL_SEED])
+    cs, ns, qs = [], [], []
+    while sum(int(np.sum(x > 0)) for x in qs) < args.antipodal_pool and len(qs) < MAX_BATCHES:
+        g = sample_grasps(mesh, n, args.batch, method="antipodal", seed=rng, mu=MU)
+        cs.append(g.contacts)
+        ns.append(g.normals)
+        qs.append(exact(g.contacts, g.normals, com, jnp.float64))
+    return np.concatenate(cs), np.concatenate(ns), com, np.concatenate(qs)
+
+
+def certify_pool(pool, contacts, normals, com, idx, tol) -> np.ndarray:
+    """``(len(idx), 3)`` lower, upper, seconds of ``certified_solve``; NaN where it crashed."""
+    got = pool.map(_certify_at, [(contacts[i], normals[i], com, tol) for i in idx])
+    return np.array([(np.nan,) * 3 if r is None else r for r in got]).reshape(len(idx), 3)
+
+
+def excess_bounds(q, lower, upper):
+    """``(at_least, at_most)`` of the relative excess ``(q - Q)/Q`` given ``0 < upper``,
+    ``lower <= Q <= upper`` and ``q >= Q`` (q is ``h`` at a direction); at most inf if lower is 0."""
+    safe = np.where(lower > 0, lower, 1.0)
+    return (q - upper) / upper, np.where(lower > 0, (q - lower) / safe, np.inf)
+
+
+def open_at(at_least, at_most, t):
+    """Grasps whose bracket leaves open on which side of the excess ``t`` they lie."""
+    return (at_least <= t) & (at_most > t)
+
+
+class TwoStage(NamedTuple):
+    """Certified brackets of solver-FC grasps, coarse first, refined where that left a threshold open.
+
+    Attributes:
+      coarse: ``(k, 3)`` lower, upper, seconds at ``COARSE_TOL`` (NaN: the reference crashed).
+      certified: ``(k,)`` coarse upper > 0; ``lower``, ``upper`` ``(c,)``: the tightest brackets
+        of those; ``refined`` ``(c,)``: refined at ``FINE_TOL``, whose ``fine`` ``(r, 3)`` it holds.
+    """
+
+    coarse: np.ndarray
+    certified: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    refined: np.ndarray
+    fine: np.ndarray
+
+
+def certify_two_stage(pool, contacts, normals, com, q, idx) -> TwoStage:
+    coarse = certify_pool(pool, contacts, normals, com, idx, COARSE_TOL)
+    cert = coarse[:, 1] > 0  # False for NaN (crashed) too
+    lo, hi = coarse[cert, 0], coarse[cert, 1]
+    at_least, at_most = excess_bounds(q[idx[cert]], lo, hi)
+    refine = np.any([open_at(at_least, at_most, t) for t in THRESHOLDS], axis=0)
+    fine = certify_pool(pool, contacts, normals, com, idx[cert][refine], FINE_TOL)
+    # Both brackets are rigorous: keep the tighter side of each.
+    lo[refine], hi[refine] = np.fmax(lo[refine], fine[:, 0]), np.fmin(hi[refine], fine[:, 1])
+    return TwoStage(coarse, cert, lo, hi, refine, fine)
+
+
+def pool_counts(q, s: TwoStage) -> dict:
+    """Counts of the pool's excess ``(q - Q)/Q`` (``q`` ``(c,)`` of the certified grasps)."""
+    at_least, at_most = excess_bounds(q, s.lower, s.upper)
+    first = excess_bounds(q, s.coarse[s.certified, 0], s.coarse[s.certified, 1])[1]
+    res = {
+        "pool": len(s.coarse),
+        "certified": int(np.sum(s.certified)),
+        "false_fc": int(np.sum(s.coarse[:, 1] == 0)),  # solver Q > 0, certified 0
+        "proved_within": int(np.sum(at_most <= THRESHOLDS[0])),
+        "proved_coarse": int(np.sum(first <= THRESHOLDS[0])),
+        "refined": int(np.sum(s.refined)),
+        "max_excess": float(np.max(at_least)) if len(q) else np.nan,
+        "q_range": (float(np.min(s.upper)), float(np.max(s.upper))) if len(q) else (np.nan,) * 2,
+        "t_coarse": float(np.median(s.coarse[s.certified, 2])) if len(q) else np.nan,
+        "t_fine": float(np.median(s.fine[:, 2])) if len(s.fine) else np.nan,
+    }
+    for t in THRESHOLDS:
+        res[f"beyond_{t:g}"] = int(np.sum(at_least > t))
+        res[f"open_{t:g}"] = int(np.sum(open_at(at_least, at_most, t)))
+    return res
+
+
+def run_pool(name, args, pool, failures):
+    """The antipodal pool of one object: solver Q, two-stage certificates, certified solver zeros."""
+    t0 = time.perf_counter()
+    contacts, normals, com, q = draw_antipodal(name, args)
+    fc = np.flatnonzero(q > 0)[: args.antipodal_pool]
+    zero = np.flatnonzero(q[: fc[-1] + 1 if len(fc) else len(q)] == 0)[: args.antipodal_nonfc]
+    res = {"name": name, "n": CONTACTS[name], "drawn": len(q), "fc_fraction": float(np.mean(q > 0))}
+    res["draw_time"] = time.perf_counter() - t0
+    print(
+        f"\n== antipodal pool, {name}: {len(q)} candidates, {res['fc_fraction']:.1%} FC by the "
+        f"solver; certifying {len(fc)} FC + {len(zero)} zero on {args.pool_cores} processes ==",
+        flush=True,
+    )
+    s = certify_two_stage(pool, contacts, normals, com, q, fc)
+    z = certify_pool(pool, contacts, normals, com, zero, COARSE_TOL)
+    res.update(pool_counts(q[fc[s.certified]], s))
+    res["cert_wall"] = time.perf_counter() - t0 - res["draw_time"]
+    res["nonfc"], res["missed_fc"] = len(zero), int(np.sum(z[:, 1] > 0))
+    res["nonfc_zero"] = int(np.sum(z[:, 1] == 0))
+    res["crashed"] = int(np.sum(np.isnan(s.coarse[:, 1])) + np.sum(np.isnan(z[:, 1])))
+    res["t_nonfc"] = float(np.median(z[:, 2])) if len(zero) else np.nan
+    _print_pool(res)
+    at_least = excess_bounds(q[fc[s.certified]], s.lower, s.upper)[0]
+    bad = at_least > THRESHOLDS[0]
+    false_fc, missed = s.coarse[:, 1] == 0, z[:, 1] > 0
+    wrong = np.concatenate([fc[s.certified][bad], fc[false_fc], zero[missed]])
+    if len(wrong):
+        failures.append(
+            {
+                "object": f"{name}_antipodal",
+                "contacts": contacts[wrong],
+                "normals": normals[wrong],
+                "com": com,
+                "q": q[wrong],
+                "lower": np.concatenate([s.lower[bad], s.coarse[false_fc, 0], z[missed, 0]]),
+                "upper": np.concatenate([s.upper[bad], s.coarse[false_fc, 1], z[missed, 1]]),
+            }
+        )
+    return res
+
+
+def _print_pool(res: dict) -> None:
+    print(
+        f"  {res['certified']} certified FC ({res['crashed']} crashed, {res['false_fc']} certified "
+        f"0); proved within 1e-3: {res['proved_within']} ({res['proved_coarse']} by the coarse "
+        f"bracket, {res['refined']} refined at {FINE_TOL:g}); beyond 1e-3 / 1e-2: "
+        f"{res['beyond_0.001']} / {res['beyond_0.01']}, left open {res['open_0.001']} / "
+        f"{res['open_0.01']}; largest excess >= {fmt(res['max_excess'])}",
+        flush=True,
+    )
+    print(
+        f"  solver 0: {res['nonfc_zero']}/{res['nonfc']} certified 0, {res['missed_fc']} "
+        f"certified FC; certified per grasp (median): {res['t_coarse']:.3f} s coarse, "
+        f"{fmt(res['t_fine'], '.3f')} s fine, {fmt(res['t_nonfc'] * 1e3, '.1f')} ms solver-0; "
+        f"{res['draw_time']:.0f} s sampling and scoring, {res['cert_wall']:.0f} s certifying",
+        flush=True,
+    )
+
+
+def pool_table(pools, args) -> str:
+    cols = [f"{r['name']} (n={r['n']})" for r in pools]
+    rows = []
+
+    def row(label, fn):
+        rows.append(f"| {label} | " + " | ".join(fn(r) for r in pools) + " |")
+
+    row(
+        "antipodal candidates drawn (solver FC fraction)",
+        lambda r: f"{r['drawn']} ({r['fc_fraction']:.1%})",
+    )
+    row(
+        "solver-FC grasps certified (certified Q range)",
+        lambda r: (
+            f"{r['certified']}/{r['pool']} ({fmt(r['q_range'][0])} .. {fmt(r['q_range'][1])})"
+        ),
+    )
+    row(
+        f"proved within 1e-3 of Q (by the tol {COARSE_TOL:g} bracket)",
+        lambda r: f"{r['proved_within']} ({r['proved_coarse']})",
+    )
+    row(f"refined at tol {FINE_TOL:g}", lambda r: str(r["refined"]))
+    row(
+        "more than 1e-3 / 1e-2 above Q (proved)",
+        lambda r: f"{r['beyond_0.001']} / {r['beyond_0.01']}",
+    )
+    row("left open at 1e-3 / 1e-2", lambda r: f"{r['open_0.001']} / {r['open_0.01']}")
+    row("largest excess (q - Q)/Q, at least", lambda r: fmt(r["max_excess"]))
+    row("solver FC, certified Q = 0 (false FC)", lambda r: str(r["false_fc"]))
+    row(
+        "solver Q = 0: certified 0 / certified FC (missed FC) / certified",
+        lambda r: f"{r['nonfc_zero']} / {r['missed_fc']} / {r['nonfc']}",
+    )
+    row("reference crashed (Qhull ended the process)", lambda r: str(r["crashed"]))
+    row(
+        f"certified per FC grasp, median, tol {COARSE_TOL:g} / {FINE_TOL:g} (s)",
+        lambda r: f"{r['t_coarse']:.3f} / {fmt(r['t_fine'], '.3f')}",
+    )
+    row("certified per solver-0 grasp, median (ms)", lambda r: fmt(r["t_nonfc"] * 1e3, ".1f"))
+    row(
+        f"section wall time: sampling and scoring / certifying on {args.pool_cores} processes (s)",
+        lambda r: f"{r['draw_time']:.0f} / {r['cert_wall']:.0f}",
+    )
+    head = "| metric | " + " | ".join(cols) + " |\n|---|" + "---|" * len(cols)
+    lines = [
+        "## Antipodal pool",
+        "",
+        f'Protocol: `sample_grasps(..., method="antipodal")` (seed [{args.seed}, n, {POOL_SEED}]), '
+        f"batches of {args.batch}, mu = {MU}, torque_scale = {TORQUE_SCALE}, L-inf, com = mean of "
+        f"mesh vertices, float64, until {args.antipodal_pool} grasps are force closure by the solver; "
+        f"each certified by `certified_solve` at tol {COARSE_TOL:g}, and again at {FINE_TOL:g} where "
+        "that bracket leaves open on which side of 1e-3 or 1e-2 the excess `(q - Q)/Q` lies (q >= Q: "
+        "it is `h` at a direction, so `(q - upper)/upper <= excess <= (q - lower)/lower`). The first "
+        f"{args.antipodal_nonfc} candidates with solver Q = 0 are certified too.",
+        "",
+        head,
+        *rows,
+        "",
+    ]
+    return "\n".join(lines)
+
+
 def fmt(x, spec=".2e"):
     return "n/a" if x is None or (isinstance(x, float) and np.isnan(x)) else format(x, spec)
 
@@ -587,16 +880,6 @@ def table(results, args, info) -> str:
 
     head = "| metric | " + " | ".join(cols) + " |\n|---|" + "---|" * len(cols)
     lines = [
-        "# Exact Q: accuracy and speed (`benchmarks/exact_q.py`)",
-        "",
-        f"Run: `python benchmarks/exact_q.py {' '.join(sys.argv[1:])}`".rstrip()
-        + f" on {info['date']}.",
-        f"Machine: {info['nproc']} CPUs (`nproc`), {info['cpu']}; JAX {info['jax']} "
-        f"({info['backend']}), Python {info['python']}; load average at start {info['load']}, "
-        f"at end {info['load_end']} (shared, loaded machine: timings are pessimistic). "
-        f"jaxgws imported from `{info['package']}`.",
-        *([f"Note: {args.note}"] if args.note else []),
-        "",
         f"Protocol: uniform surface contacts, face normals, mu = {MU}, torque_scale = {TORQUE_SCALE}, "
         f"L-inf, com = mean of mesh vertices, seed {args.seed}; certified reference "
         f"`certified_solve`/`certified_q` tol {TOL:g}; relative error `(q - upper)/upper`. "
@@ -613,10 +896,30 @@ def table(results, args, info) -> str:
     return "\n".join(lines)
 
 
-def save(results, args, info, failures, final):
+def header(args, info) -> str:
+    return "\n".join(
+        [
+            "# Exact Q: accuracy and speed (`benchmarks/exact_q.py`)",
+            "",
+            f"Run: `python benchmarks/exact_q.py {' '.join(sys.argv[1:])}`".rstrip()
+            + f" on {info['date']}.",
+            f"Machine: {info['nproc']} CPUs (`nproc`), {info['cpu']}; JAX {info['jax']} "
+            f"({info['backend']}), Python {info['python']}; load average at start {info['load']}, "
+            f"at end {info['load_end']} (shared, loaded machine: timings are pessimistic). "
+            f"jaxgws imported from `{info['package']}`.",
+            *([f"Note: {args.note}"] if args.note else []),
+            "",
+        ]
+    )
+
+
+def save(results, pools, args, info, failures, final):
     """Write the table (after every object, so a cut-off run keeps what it has) and failures."""
     info["load_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    text = table(results, args, info)
+    parts = [header(args, info)]
+    parts += [table(results, args, info)] if results else []
+    parts += [pool_table(pools, args)] if pools else []
+    text = "\n".join(parts)
     if final:
         print("\n" + text)
     out = pathlib.Path(args.out)
@@ -648,14 +951,19 @@ def main(argv=None):
     print(f"targets: {TARGETS}", flush=True)
     failures: list = []
     worker = Worker()
+    pool = Pool(args.pool_cores, worker)
+    results, pools = [], []
     try:
-        results = []
         for o in args.objects:
-            results.append(run_object(o, args, failures, worker))
-            save(results, args, info, failures, final=False)
+            if not args.only_pool:
+                results.append(run_object(o, args, failures, worker))
+            if args.antipodal_pool > 0:
+                pools.append(run_pool(o, args, pool, failures))
+            save(results, pools, args, info, failures, final=False)
     finally:
+        pool.close()
         worker.close()
-    save(results, args, info, failures, final=True)
+    save(results, pools, args, info, failures, final=True)
 
 
 if __name__ == "__main__":
