@@ -42,10 +42,35 @@ from jaxgws.synthesis import optimize  # noqa: E402
 OBJECTS = {"011_banana": 3, "035_power_drill": 4, "021_bleach_cleanser": 5}
 MU = 0.3
 
+# Where the exact Q enters the loop (``--exact``): key, label, SynthesisOptions overrides.
+VARIANTS = {
+    "every4": ("surrogate, exact direction every 4 steps", {"exact_every": 4, "exact_phase": 0.0}),
+    "every1": ("surrogate, exact direction every step", {"exact_every": 1, "exact_phase": 0.0}),
+    "every2": ("surrogate, exact direction every 2 steps", {"exact_every": 2, "exact_phase": 0.0}),
+    "every8": ("surrogate, exact direction every 8 steps", {"exact_every": 8, "exact_phase": 0.0}),
+    "last20": ("exact Q in force closure, last 20% of steps", {"exact_phase": 0.2}),
+    "last50": ("exact Q in force closure, last 50% of steps", {"exact_phase": 0.5}),
+    "all": ("exact Q in force closure, every step", {"exact_phase": 1.0}),
+    "all_noinject": (
+        "exact Q in force closure, every step, no exact direction injected",
+        {"exact_every": 0, "exact_phase": 1.0},
+    ),
+}
 
-def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int, restarts: int) -> dict:
+
+def run_synthesis(
+    mesh, n: int, batch: int, steps: int, seed: int, restarts: int, verbose=True, keep=None, **kw
+) -> dict:
+    """One ``optimize`` run with ``kw`` overrides, summarised (``keep``: a list the result is
+    appended to)."""
     marks = []
     start = time.perf_counter()
+
+    def callback(done, values):
+        marks.append((done, time.perf_counter() - start))
+        if verbose:
+            print(f"  step {done}: {marks[-1][1]:.0f} s", flush=True)
+
     res = optimize(
         mesh,
         n,
@@ -54,12 +79,12 @@ def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int, restarts: int
         mu=MU,
         seed=seed,
         restarts=restarts,
-        callback=lambda done, v: (
-            marks.append((done, time.perf_counter() - start)),
-            print(f"  step {done}: {time.perf_counter() - start:.0f} s", flush=True),
-        ),
+        callback=callback,
+        **kw,
     )
     wall = time.perf_counter() - start
+    if keep is not None:
+        keep.append(res)
     first_chunk = marks[0][1] if marks else float("nan")
     # Per step after the first chunk (which compiles).
     step_s = (
@@ -68,6 +93,7 @@ def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int, restarts: int
         else float("nan")
     )
     return {
+        "steps": steps,
         "step_ms_after_compile": 1e3 * step_s,
         "force_closure": float(res.force_closure.mean()),
         "median_q": float(np.median(res.q)),
@@ -77,6 +103,8 @@ def run_synthesis(mesh, n: int, batch: int, steps: int, seed: int, restarts: int
         "best_q": float(res.q.max()),
         "wall_s": wall,
         "first_chunk_s_incl_compile": first_chunk,
+        # The first chunk's steps at the later steps' rate; the rest of it is compilation.
+        "compile_s": first_chunk - marks[0][0] * step_s if len(marks) > 1 else float("nan"),
         "surrogate_final_median": float(np.median(res.surrogate)),
     }
 
@@ -102,11 +130,12 @@ def run_sampling(mesh, n: int, count: int, seed: int, chunk: int = 4096) -> dict
     }
 
 
-def run_exact_gradient(mesh, n: int, batch: int, seed: int, repeats: int = 5) -> dict:
+def run_exact_gradient(mesh, n: int, batch: int, seed: int, repeats: int = 5, grasps=None) -> dict:
     """What the exact Q with its gradient costs per synthesis step: ``jit(value_and_grad)`` of
-    the summed exact Q of ``batch`` uniform random grasps (as the synthesis starts), with the
-    solver's compile options on CPU."""
-    s = sample_grasps(mesh, n, batch, method="uniform", seed=seed)
+    the summed exact Q of ``batch`` uniform random grasps (as the synthesis starts), or of
+    ``grasps`` (an object with ``contacts`` and ``normals``), with the solver's compile options
+    on CPU."""
+    s = sample_grasps(mesh, n, batch, method="uniform", seed=seed) if grasps is None else grasps
     com = jnp.asarray(mesh.com)
 
     def total(c, nn):
@@ -126,13 +155,118 @@ def run_exact_gradient(mesh, n: int, batch: int, seed: int, repeats: int = 5) ->
         _, grads = jax.block_until_ready(step(c, nn))
         times.append(time.perf_counter() - start)
     median = float(np.median(times))
+    q = np.asarray(ferrari_canny(c, nn, com, mu=MU))
     return {
-        "batch": batch,
+        "batch": int(c.shape[0]),
+        "force_closure": float(np.mean(q > 0)),
         "step_ms": 1e3 * median,
         "grasps_per_s": batch / median,
         "compile_s": first - median,
         "gradients_finite": bool(all(np.all(np.isfinite(np.asarray(g))) for g in grads)),
     }
+
+
+def equal_time_steps(budget_s: float, step_ms: float, chunk: int = 20) -> int:
+    """Steps (a multiple of ``chunk``, at least one chunk) that take ``budget_s`` at ``step_ms``."""
+    return max(chunk, int(round(1e3 * budget_s / step_ms / chunk)) * chunk)
+
+
+def compare_variants(mesh, n: int, args, keys: list[str], budget_key: str) -> dict:
+    """Every variant at ``args.steps`` steps, then at the steps that take as long as the
+    ``budget_key`` variant's run (compilation excluded), and the exact value_and_grad on the
+    budget variant's final (force-closure) grasps."""
+    run = dict(batch=args.batch, seed=args.seed, restarts=args.restarts, verbose=False)
+    same, kept = {}, []
+    for key in keys:
+        keep = kept if key == budget_key else None
+        same[key] = run_synthesis(mesh, n, steps=args.steps, keep=keep, **run, **VARIANTS[key][1])
+        print(f"  {key} @ {args.steps}: {json.dumps(same[key])}", flush=True)
+    budget_s = same[budget_key]["step_ms_after_compile"] * args.steps / 1e3
+    timed = {budget_key: same[budget_key]}
+    for key in keys:
+        if key == budget_key:
+            continue
+        steps = equal_time_steps(budget_s, same[key]["step_ms_after_compile"])
+        timed[key] = run_synthesis(mesh, n, steps=steps, **run, **VARIANTS[key][1])
+        print(f"  {key} @ {steps}: {json.dumps(timed[key])}", flush=True)
+    final = run_exact_gradient(mesh, n, args.batch, args.seed, grasps=kept[0])
+    return {
+        "equal_steps": same,
+        "equal_time": timed,
+        "budget_variant": budget_key,
+        "budget_s": budget_s,
+        "exact_gradient_final_grasps": final,
+    }
+
+
+def _table(rows: dict, ref: str) -> list[str]:
+    out = [
+        "| variant | steps | ms/step | compile s | FC | median Q | best Q | median vs ref |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    base = rows[ref]["median_q"]
+    for key, r in rows.items():
+        out.append(
+            f"| {VARIANTS[key][0]} | {r['steps']} | {r['step_ms_after_compile']:.0f} "
+            f"| {r['compile_s']:.0f} | {100 * r['force_closure']:.0f} % | {r['median_q']:.4f} "
+            f"| {r['best_q']:.4f} | {r['median_q'] / base:.3f} |"
+        )
+    return out
+
+
+def write_exact_markdown(results: dict, path: str) -> None:
+    """``synthesis_exact.md``: per object the per-step cost of the exact Q with its gradient and
+    the variants at equal steps and at equal time."""
+    lines = [
+        "# Where the exact Q pays in contact-level synthesis (`benchmarks/synthesis.py --exact`)",
+        "",
+        f"batch {results['batch']}, {results['steps']} steps, restarts {results['restarts']}, "
+        f"mu {results['mu']}, seed {results['seed']}, devices {results['devices']}. "
+        "ms/step after the first (compiling) chunk; 'median vs ref' against the first row.",
+    ]
+    for name in OBJECTS:
+        if name not in results:
+            continue
+        row = results[name]
+        g, f = row["exact_gradient"], row["exact_gradient_final_grasps"]
+        ref = row["budget_variant"]
+        lines += [
+            "",
+            f"## {name} ({row['contacts']} contacts)",
+            "",
+            f"Exact Q + gradient (`jit(value_and_grad)`, {g['batch']} grasps): "
+            f"{g['step_ms']:.0f} ms on uniform random starts ({100 * g['force_closure']:.0f} % FC), "
+            f"{f['step_ms']:.0f} ms on the final grasps of '{VARIANTS[ref][0]}' "
+            f"({100 * f['force_closure']:.0f} % FC).",
+            "",
+            f"Equal steps ({results['steps']}):",
+            "",
+            *_table(row["equal_steps"], ref),
+            "",
+            f"Equal time (the steps of '{VARIANTS[ref][0]}', {row['budget_s']:.1f} s "
+            "after compilation):",
+            "",
+            *_table(row["equal_time"], ref),
+        ]
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
+def main_exact(args) -> None:
+    """``--exact``: the variants of :data:`VARIANTS` on every object; JSON and Markdown."""
+    keys = args.variants or list(VARIANTS)
+    results = {k: getattr(args, k) for k in ("batch", "steps", "restarts", "seed")}
+    results.update(mu=MU, devices=str(jax.devices()), variants={k: VARIANTS[k] for k in keys})
+    os.makedirs(args.out, exist_ok=True)
+    for name in args.objects:
+        n, mesh = OBJECTS[name], load_mesh(name)
+        print(name, flush=True)
+        row = {"contacts": n, **compare_variants(mesh, n, args, keys, keys[0])}
+        row["exact_gradient"] = run_exact_gradient(mesh, n, args.batch, args.seed + 2)
+        results[name] = row
+        with open(os.path.join(args.out, "synthesis_exact.json"), "w") as fh:
+            json.dump(results, fh, indent=1)
+        write_exact_markdown(results, os.path.join(args.out, "synthesis_exact.md"))
 
 
 def main() -> None:
@@ -147,8 +281,15 @@ def main() -> None:
     ap.add_argument(
         "--no-exact-gradient", action="store_true", help="skip timing exact Q + gradient per step"
     )
+    ap.add_argument(
+        "--exact", action="store_true",
+        help="compare where the exact Q enters the loop (VARIANTS; the first one sets the budget)",
+    )  # fmt: skip
+    ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), help="with --exact")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
+    if args.exact:
+        return main_exact(args)
     results = {"batch": args.batch, "steps": args.steps, "restarts": args.restarts, "mu": MU}
     results["devices"] = str(jax.devices())
     for name in args.objects:

@@ -18,6 +18,7 @@ from jaxgws.grasp import check_option
 from jaxgws.solver import ferrari_canny
 from jaxgws.solver.norms import HARD, LINF, ContactModel, Norm, as_contact_model, as_norm
 from jaxgws.synthesis.loop import (
+    EXACT_LOSS_SOLVER,
     NORMAL_MODES,
     _Config,
     _normals_of,
@@ -53,6 +54,10 @@ class SynthesisOptions(NamedTuple):
       exact_every: every ``exact_every`` steps the exact solver's minimiser replaces the worst
         tracked direction (0: never); descent alone misses the sharp minimum near the boundary
         of force closure.
+      exact_phase: share of the steps, at the end, in which force-closure grasps climb the exact
+        Q with its Danskin gradient (:func:`jaxgws.synthesis.loop.exact_objective`) instead of
+        the surrogate; grasps outside force closure (Q = 0, no gradient) keep the surrogate
+        (0: never; 1: every step).
       restarts, restart_fraction: at ``restarts`` evenly spaced steps the worst
         ``restart_fraction`` of the batch restarts from jittered copies of the best grasps (0:
         ``batch`` independent runs).
@@ -79,6 +84,7 @@ class SynthesisOptions(NamedTuple):
     reseed_every: int = 5
     reseed_starts: int = 16
     exact_every: int = 4
+    exact_phase: float = 0.0
     restarts: int = 8
     restart_fraction: float = 0.25
     chunk: int = 20
@@ -165,6 +171,8 @@ def _check(n_contacts: int, o: SynthesisOptions) -> None:
     for name in ("torque_scale", "min_distance", "penalty_weight"):
         if not getattr(o, name) >= 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(o, name)!r}")
+    if not 0 <= o.exact_phase <= 1:
+        raise ValueError(f"exact_phase must be in [0, 1], got {o.exact_phase!r}")
     if not 0 <= o.restart_fraction <= 0.5:
         raise ValueError(f"restart_fraction must be in [0, 0.5], got {o.restart_fraction!r}")
 
@@ -239,7 +247,9 @@ def _loop_setup(o: SynthesisOptions, region: _Region, mesh, surf, lr: float, dty
         max_step=surf.edge.astype(dtype),
         lr=arr(lr),
         torsion=arr(o.torsion),
+        exact_from=jnp.asarray(o.steps - round(o.exact_phase * o.steps), jnp.int32),
     )
+    exact_loss = o.exact_phase > 0
     cfg = _Config(
         norm=as_norm(o.norm),
         normals=o.normals,
@@ -253,8 +263,10 @@ def _loop_setup(o: SynthesisOptions, region: _Region, mesh, surf, lr: float, dty
         reseed_starts=int(o.reseed_starts),
         reseed_iters=40,
         exact_every=int(o.exact_every),
-        # Static only for the exact injection; elsewhere the traced torsion carries the model.
-        model=model if int(o.exact_every) > 0 else HARD,
+        # Static only for the exact solver's calls; elsewhere the traced torsion carries the model.
+        model=model if int(o.exact_every) > 0 or exact_loss else HARD,
+        exact_loss=exact_loss,
+        exact_options=EXACT_LOSS_SOLVER,
     )
     return prm, cfg
 

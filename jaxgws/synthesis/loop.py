@@ -30,7 +30,7 @@ import optax
 
 from jaxgws.geometry.surface import SurfaceArrays, face_normal, interpolated_normal, project
 from jaxgws.grasp import Grasp
-from jaxgws.solver import SolverOptions, solve_direction
+from jaxgws.solver import SolverOptions, quality, solve_direction
 from jaxgws.solver.norms import HARD, ContactModel, Norm
 from jaxgws.solver.numerics import safe_norm
 from jaxgws.solver.xla_options import options_for
@@ -65,7 +65,9 @@ class _Config(NamedTuple):
     reseed_starts: int
     reseed_iters: int
     exact_every: int
-    model: ContactModel = HARD  # for the exact injection (the traced torsion does the rest)
+    model: ContactModel = HARD  # of the exact solver's calls (the traced torsion does the rest)
+    exact_loss: bool = False  # compile the exact-Q branch (taken from step ``exact_from`` on)
+    exact_options: SolverOptions = SolverOptions()  # of the exact-Q branch
 
 
 class _Params(NamedTuple):
@@ -80,6 +82,7 @@ class _Params(NamedTuple):
     max_step: jax.Array
     lr: jax.Array
     torsion: jax.Array | float = 0.0  # of soft fingers (m); 0 for hard ones
+    exact_from: jax.Array | int = 0  # first step that climbs the exact Q (with ``exact_loss``)
 
 
 class _State(NamedTuple):
@@ -138,7 +141,7 @@ def _tangent(x: jax.Array, normals: jax.Array) -> jax.Array:
 
 
 def _grasp_step(contacts, faces, tstate: TrackState, surf, prm, cfg):
-    """Per-grasp part of a step: track directions, surrogate value and search direction."""
+    """Per-grasp part of a step: track directions; the surrogate and its tangent gradient."""
     normals = _normals_of(contacts, faces, surf, cfg.normals)
     g = _grasp(contacts, normals, prm)
     tstate, values = track(
@@ -151,14 +154,44 @@ def _grasp_step(contacts, faces, tstate: TrackState, surf, prm, cfg):
     )
     u = jax.lax.stop_gradient(to_direction(tstate.z[jnp.argmin(values)], torque_weight(g)))
     value, grad = jax.value_and_grad(_objective)(contacts, faces, u, surf, prm, cfg)
-    grad = _tangent(grad, normals)
+    return tstate, value, _tangent(grad, normals)
+
+
+def _loss_grad(grad, contacts, normals, prm, cfg):
+    """Tangent gradient of the loss ``-S / |grad S| + w * penalty`` of one grasp."""
     gsq = jnp.sum(grad * grad)
     ok = gsq > 0
     grad = jnp.where(ok, grad / jnp.sqrt(jnp.where(ok, gsq, 1.0)), 0.0)
     pen_grad = jax.grad(_penalty)(contacts, prm, cfg)
-    # Gradient of the loss  -S / |grad S| + w * penalty  (tangent part).
-    loss_grad = _tangent(-grad + cfg.penalty_weight * pen_grad, normals)
-    return tstate, value, loss_grad, normals
+    return _tangent(-grad + cfg.penalty_weight * pen_grad, normals)
+
+
+def exact_objective(contacts, faces, surf: SurfaceArrays, prm: _Params, cfg: _Config):
+    """Exact Q ``(B,)`` of the batch ``(B, n, 3)``, its force-closure flags ``(B,)`` and its
+    tangent (Danskin) gradient ``dQ/dcontacts`` ``(B, n, 3)``, the normals following the contacts.
+
+    The solver's own minimiser and multipliers make the gradient exact at the kinks where ``u*``
+    sits, where the surrogate's ``grad h(u)`` at a tracked direction splits a hinged contact's share.
+    """
+
+    def total(c):
+        normals = jax.vmap(lambda ci, fi: _normals_of(ci, fi, surf, cfg.normals))(c, faces)
+        res = quality(
+            c,
+            normals,
+            prm.com,
+            mu=prm.mu,
+            norm=cfg.norm,
+            torque_scale=prm.torque_scale,
+            contact_model=cfg.model,
+            torsion=prm.torsion,
+            options=cfg.exact_options,
+            devices=jax.local_devices()[:1],  # one device: the loop's batch is not sharded
+        )
+        return jnp.sum(res.q), (res.q, res.force_closure, normals)
+
+    (_, (q, closure, normals)), grad = jax.value_and_grad(total, has_aux=True)(contacts)
+    return q, closure, _tangent(grad, jax.lax.stop_gradient(normals))
 
 
 def _move(contacts, faces, update, normals, surf, prm, cfg):
@@ -202,6 +235,9 @@ _LIGHT_SOLVER = SolverOptions()._replace(
     **{k: v for k, v in _LIGHT.items() if k in SolverOptions._fields}
 )
 
+# The exact-Q branch's solver: the scoring defaults, so that its Q and gradient are the final ones.
+EXACT_LOSS_SOLVER = SolverOptions()
+
 
 def _inject_exact(tstate: TrackState, contacts, faces, surf, prm, cfg) -> TrackState:
     """Replace the worst tracked direction by the exact solver's minimiser (one grasp)."""
@@ -218,7 +254,7 @@ def _inject_exact(tstate: TrackState, contacts, faces, surf, prm, cfg) -> TrackS
 
 
 def _make_step(optimizer: optax.GradientTransformation, surf, prm, cfg):
-    def exact(state: _State) -> _State:
+    def inject(state: _State) -> _State:
         tstate = jax.vmap(_inject_exact, in_axes=(0, 0, 0, None, None, None))(
             state.track, state.contacts, state.faces, surf, prm, cfg
         )
@@ -231,15 +267,40 @@ def _make_step(optimizer: optax.GradientTransformation, surf, prm, cfg):
         )
         return state._replace(track=tstate)
 
-    def step(state: _State, _: None) -> tuple[_State, jax.Array]:
+    def surrogate(state: _State) -> tuple[TrackState, jax.Array, jax.Array]:
+        """Refreshed tracked directions, the surrogate ``(B,)`` and its gradient ``(B, n, 3)``."""
         state = jax.lax.cond(state.step % cfg.reseed_every == 0, reseed, lambda s: s, state)
         if cfg.exact_every > 0:
             state = jax.lax.cond(
-                state.step % cfg.exact_every == cfg.exact_every - 1, exact, lambda s: s, state
+                state.step % cfg.exact_every == cfg.exact_every - 1, inject, lambda s: s, state
             )
-        tstate, value, loss_grad, normals = jax.vmap(
-            _grasp_step, in_axes=(0, 0, 0, None, None, None)
-        )(state.contacts, state.faces, state.track, surf, prm, cfg)
+        return jax.vmap(_grasp_step, in_axes=(0, 0, 0, None, None, None))(
+            state.contacts, state.faces, state.track, surf, prm, cfg
+        )
+
+    def exact_q(state: _State) -> tuple[TrackState, jax.Array, jax.Array]:
+        """The exact Q and its gradient on force-closure grasps; outside force closure (Q = 0, no
+        gradient) the surrogate, computed only while the batch holds such a grasp (the tracked
+        directions wait meanwhile)."""
+        q, closure, dq = exact_objective(state.contacts, state.faces, surf, prm, cfg)
+        tstate, value, grad = jax.lax.cond(
+            jnp.all(closure), lambda s: (s.track, q, dq), surrogate, state
+        )
+        return tstate, jnp.where(closure, q, value), jnp.where(closure[:, None, None], dq, grad)
+
+    def step(state: _State, _: None) -> tuple[_State, jax.Array]:
+        if cfg.exact_loss:
+            tstate, value, grad = jax.lax.cond(
+                state.step >= prm.exact_from, exact_q, surrogate, state
+            )
+        else:
+            tstate, value, grad = surrogate(state)
+        normals = jax.vmap(lambda c, f: _normals_of(c, f, surf, cfg.normals))(
+            state.contacts, state.faces
+        )
+        loss_grad = jax.vmap(_loss_grad, in_axes=(0, 0, 0, None, None))(
+            grad, state.contacts, normals, prm, cfg
+        )
         updates, opt_state = optimizer.update(loss_grad, state.opt_state, state.contacts)
         updates = jax.tree_util.tree_map(lambda x: prm.lr * x, updates)
         contacts, faces = jax.vmap(_move, in_axes=(0, 0, 0, 0, None, None, None))(
