@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 from jaxgws import ferrari_canny  # noqa: E402
 from jaxgws.geometry.mesh import load_mesh  # noqa: E402
 from jaxgws.geometry.sampling import sample_grasps  # noqa: E402
+from jaxgws.solver import SolverOptions  # noqa: E402
 from jaxgws.solver.xla_options import options_for  # noqa: E402
 from jaxgws.synthesis import optimize  # noqa: E402
 
@@ -51,6 +52,10 @@ VARIANTS = {
     "last20": ("exact Q in force closure, last 20% of steps", {"exact_phase": 0.2}),
     "last50": ("exact Q in force closure, last 50% of steps", {"exact_phase": 0.5}),
     "all": ("exact Q in force closure, every step", {"exact_phase": 1.0}),
+    "all_full": (
+        "exact Q in force closure, every step, scoring solver options",
+        {"exact_phase": 1.0, "exact_solver": SolverOptions()},
+    ),
     "all_noinject": (
         "exact Q in force closure, every step, no exact direction injected",
         {"exact_every": 0, "exact_phase": 1.0},

@@ -15,10 +15,10 @@ import optax
 
 from jaxgws.geometry.surface import SurfaceArrays, project, surface_arrays
 from jaxgws.grasp import check_option
-from jaxgws.solver import ferrari_canny
+from jaxgws.solver import SolverOptions, ferrari_canny
 from jaxgws.solver.norms import HARD, LINF, ContactModel, Norm, as_contact_model, as_norm
 from jaxgws.synthesis.loop import (
-    EXACT_LOSS_SOLVER,
+    LOOP_SOLVER,
     NORMAL_MODES,
     _Config,
     _normals_of,
@@ -58,6 +58,9 @@ class SynthesisOptions(NamedTuple):
         Q with its Danskin gradient (:func:`jaxgws.synthesis.loop.exact_objective`) instead of
         the surrogate; grasps outside force closure (Q = 0, no gradient) keep the surrogate
         (0: never; 1: every step).
+      exact_solver: :class:`jaxgws.solver.SolverOptions` of those exact-Q steps (default the
+        in-loop light settings, :data:`jaxgws.synthesis.loop.LOOP_SOLVER`; ``SolverOptions()``,
+        the scoring defaults, costs about twice as much per step).
       restarts, restart_fraction: at ``restarts`` evenly spaced steps the worst
         ``restart_fraction`` of the batch restarts from jittered copies of the best grasps (0:
         ``batch`` independent runs).
@@ -85,6 +88,7 @@ class SynthesisOptions(NamedTuple):
     reseed_starts: int = 16
     exact_every: int = 4
     exact_phase: float = 0.0
+    exact_solver: SolverOptions = LOOP_SOLVER
     restarts: int = 8
     restart_fraction: float = 0.25
     chunk: int = 20
@@ -171,6 +175,8 @@ def _check(n_contacts: int, o: SynthesisOptions) -> None:
     for name in ("torque_scale", "min_distance", "penalty_weight"):
         if not getattr(o, name) >= 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(o, name)!r}")
+    if not isinstance(o.exact_solver, SolverOptions):
+        raise TypeError(f"exact_solver must be a SolverOptions, got {o.exact_solver!r}")
     if not 0 <= o.exact_phase <= 1:
         raise ValueError(f"exact_phase must be in [0, 1], got {o.exact_phase!r}")
     if not 0 <= o.restart_fraction <= 0.5:
@@ -265,8 +271,7 @@ def _loop_setup(o: SynthesisOptions, region: _Region, mesh, surf, lr: float, dty
         exact_every=int(o.exact_every),
         # Static only for the exact solver's calls; elsewhere the traced torsion carries the model.
         model=model if int(o.exact_every) > 0 or exact_loss else HARD,
-        exact_loss=exact_loss,
-        exact_options=EXACT_LOSS_SOLVER,
+        exact_solver=o.exact_solver if exact_loss else None,
     )
     return prm, cfg
 

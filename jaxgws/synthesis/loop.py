@@ -66,8 +66,7 @@ class _Config(NamedTuple):
     reseed_iters: int
     exact_every: int
     model: ContactModel = HARD  # of the exact solver's calls (the traced torsion does the rest)
-    exact_loss: bool = False  # compile the exact-Q branch (taken from step ``exact_from`` on)
-    exact_options: SolverOptions = SolverOptions()  # of the exact-Q branch
+    exact_solver: SolverOptions | None = None  # of the exact-Q branch (None: no such branch)
 
 
 class _Params(NamedTuple):
@@ -82,7 +81,7 @@ class _Params(NamedTuple):
     max_step: jax.Array
     lr: jax.Array
     torsion: jax.Array | float = 0.0  # of soft fingers (m); 0 for hard ones
-    exact_from: jax.Array | int = 0  # first step that climbs the exact Q (with ``exact_loss``)
+    exact_from: jax.Array | int = 0  # first step that climbs the exact Q (with ``exact_solver``)
 
 
 class _State(NamedTuple):
@@ -185,7 +184,7 @@ def exact_objective(contacts, faces, surf: SurfaceArrays, prm: _Params, cfg: _Co
             torque_scale=prm.torque_scale,
             contact_model=cfg.model,
             torsion=prm.torsion,
-            options=cfg.exact_options,
+            options=cfg.exact_solver,
             devices=jax.local_devices()[:1],  # one device: the loop's batch is not sharded
         )
         return jnp.sum(res.q), (res.q, res.force_closure, normals)
@@ -221,7 +220,8 @@ def _reseed_one(tstate: TrackState, contacts, faces, key, surf, prm, cfg) -> Tra
     return tstate.replace_rows(jnp.where(survived, keep, 0), z[keep], survived, 1e-3)
 
 
-# Lighter exact-solver settings for the in-loop minimiser (fields absent from SolverOptions skipped).
+# Lighter exact-solver settings for the in-loop minimiser and, by default, the exact-Q steps
+# (fields absent from SolverOptions skipped).
 _LIGHT = {
     "random_directions": 64,
     "screw_axes": 64,
@@ -231,19 +231,16 @@ _LIGHT = {
     "narrow_starts": 0,
     "polish_candidates": 2,
 }
-_LIGHT_SOLVER = SolverOptions()._replace(
+LOOP_SOLVER = SolverOptions()._replace(
     **{k: v for k, v in _LIGHT.items() if k in SolverOptions._fields}
 )
-
-# The exact-Q branch's solver: the scoring defaults, so that its Q and gradient are the final ones.
-EXACT_LOSS_SOLVER = SolverOptions()
 
 
 def _inject_exact(tstate: TrackState, contacts, faces, surf, prm, cfg) -> TrackState:
     """Replace the worst tracked direction by the exact solver's minimiser (one grasp)."""
     normals = _normals_of(contacts, faces, surf, cfg.normals)
     g = jax.tree_util.tree_map(jax.lax.stop_gradient, _grasp(contacts, normals, prm))
-    options = _LIGHT_SOLVER
+    options = LOOP_SOLVER
     u = solve_direction(g, cfg.norm, cfg.model, options)
     scale = torque_weight(g)
     values = jax.vmap(lambda z: surrogate_value(to_direction(z, scale), g, cfg.norm))(tstate.z)
@@ -278,7 +275,7 @@ def _make_step(optimizer: optax.GradientTransformation, surf, prm, cfg):
             state.contacts, state.faces, state.track, surf, prm, cfg
         )
 
-    def exact_q(state: _State) -> tuple[TrackState, jax.Array, jax.Array]:
+    def solved(state: _State) -> tuple[TrackState, jax.Array, jax.Array]:
         """The exact Q and its gradient on force-closure grasps; outside force closure (Q = 0, no
         gradient) the surrogate, computed only while the batch holds such a grasp (the tracked
         directions wait meanwhile)."""
@@ -289,12 +286,12 @@ def _make_step(optimizer: optax.GradientTransformation, surf, prm, cfg):
         return tstate, jnp.where(closure, q, value), jnp.where(closure[:, None, None], dq, grad)
 
     def step(state: _State, _: None) -> tuple[_State, jax.Array]:
-        if cfg.exact_loss:
-            tstate, value, grad = jax.lax.cond(
-                state.step >= prm.exact_from, exact_q, surrogate, state
-            )
-        else:
+        if cfg.exact_solver is None:
             tstate, value, grad = surrogate(state)
+        else:  # force-closure grasps climb Q itself from step exact_from on
+            tstate, value, grad = jax.lax.cond(
+                state.step >= prm.exact_from, solved, surrogate, state
+            )
         normals = jax.vmap(lambda c, f: _normals_of(c, f, surf, cfg.normals))(
             state.contacts, state.faces
         )
