@@ -39,6 +39,7 @@ from jaxgws.geometry.sampling import sample_grasps  # noqa: E402
 from jaxgws.solver import SolverOptions  # noqa: E402
 from jaxgws.solver.xla_options import options_for  # noqa: E402
 from jaxgws.synthesis import optimize  # noqa: E402
+from jaxgws.synthesis.loop import LOOP_SOLVER  # noqa: E402
 
 OBJECTS = {"011_banana": 3, "035_power_drill": 4, "021_bleach_cleanser": 5}
 MU = 0.3
@@ -69,10 +70,10 @@ def run_synthesis(
     """One ``optimize`` run with ``kw`` overrides, summarised (``keep``: a list the result is
     appended to)."""
     marks = []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
 
     def callback(done, values):
-        marks.append((done, time.perf_counter() - start))
+        marks.append((done, time.perf_counter() - start, time.process_time() - cpu))
         if verbose:
             print(f"  step {done}: {marks[-1][1]:.0f} s", flush=True)
 
@@ -90,16 +91,18 @@ def run_synthesis(
     wall = time.perf_counter() - start
     if keep is not None:
         keep.append(res)
-    first_chunk = marks[0][1] if marks else float("nan")
-    # Per step after the first chunk (which compiles).
-    step_s = (
-        (marks[-1][1] - marks[0][1]) / (marks[-1][0] - marks[0][0])
-        if len(marks) > 1
-        else float("nan")
+    first = marks[0]
+    # Per step: the median over the chunks after the first (which compiles; a later one may
+    # compile the restarts' jitter), in wall and in process CPU seconds (all threads; less
+    # sensitive than wall time to other processes on a shared machine).
+    rates = np.diff(np.asarray(marks), axis=0)
+    step_s, step_cpu = (
+        np.median(rates[:, k] / rates[:, 0]) if len(rates) else np.nan for k in (1, 2)
     )
     return {
         "steps": steps,
         "step_ms_after_compile": 1e3 * step_s,
+        "step_cpu_ms_after_compile": 1e3 * step_cpu,
         "force_closure": float(res.force_closure.mean()),
         "median_q": float(np.median(res.q)),
         "median_q_force_closure": float(np.median(res.q[res.force_closure]))
@@ -107,9 +110,10 @@ def run_synthesis(
         else 0.0,
         "best_q": float(res.q.max()),
         "wall_s": wall,
-        "first_chunk_s_incl_compile": first_chunk,
+        "first_chunk_s_incl_compile": first[1],
         # The first chunk's steps at the later steps' rate; the rest of it is compilation.
-        "compile_s": first_chunk - marks[0][0] * step_s if len(marks) > 1 else float("nan"),
+        "compile_s": first[1] - first[0] * step_s,
+        "compile_cpu_s": first[2] - first[0] * step_cpu,
         "surrogate_final_median": float(np.median(res.surrogate)),
     }
 
@@ -135,16 +139,18 @@ def run_sampling(mesh, n: int, count: int, seed: int, chunk: int = 4096) -> dict
     }
 
 
-def run_exact_gradient(mesh, n: int, batch: int, seed: int, repeats: int = 5, grasps=None) -> dict:
+def run_exact_gradient(
+    mesh, n: int, batch: int, seed: int, repeats: int = 5, grasps=None, options=None
+) -> dict:
     """What the exact Q with its gradient costs per synthesis step: ``jit(value_and_grad)`` of
     the summed exact Q of ``batch`` uniform random grasps (as the synthesis starts), or of
-    ``grasps`` (an object with ``contacts`` and ``normals``), with the solver's compile options
-    on CPU."""
+    ``grasps`` (an object with ``contacts`` and ``normals``), with solver ``options`` (default
+    the scoring ones) and the solver's compile options on CPU; wall and process CPU time."""
     s = sample_grasps(mesh, n, batch, method="uniform", seed=seed) if grasps is None else grasps
     com = jnp.asarray(mesh.com)
 
     def total(c, nn):
-        return ferrari_canny(c, nn, com, mu=MU).sum()
+        return ferrari_canny(c, nn, com, mu=MU, options=options).sum()
 
     step = jax.jit(
         jax.value_and_grad(total, argnums=(0, 1)),
@@ -154,17 +160,20 @@ def run_exact_gradient(mesh, n: int, batch: int, seed: int, repeats: int = 5, gr
     start = time.perf_counter()
     jax.block_until_ready(step(c, nn))
     first = time.perf_counter() - start
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, cpu0 = time.perf_counter(), time.process_time()
         _, grads = jax.block_until_ready(step(c, nn))
         times.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - cpu0)
     median = float(np.median(times))
     q = np.asarray(ferrari_canny(c, nn, com, mu=MU))
     return {
         "batch": int(c.shape[0]),
+        "options": "scoring" if options is None else "in-loop (LOOP_SOLVER)",
         "force_closure": float(np.mean(q > 0)),
         "step_ms": 1e3 * median,
+        "step_cpu_ms": 1e3 * float(np.median(cpu)),
         "grasps_per_s": batch / median,
         "compile_s": first - median,
         "gradients_finite": bool(all(np.all(np.isfinite(np.asarray(g))) for g in grads)),
@@ -177,7 +186,7 @@ def equal_time_steps(budget_s: float, step_ms: float, chunk: int = 20) -> int:
 
 
 def compare_variants(mesh, n: int, args, keys: list[str], budget_key: str) -> dict:
-    """Every variant at ``args.steps`` steps, then at the steps that take as long as the
+    """Every variant at ``args.steps`` steps, then at the steps that cost as much CPU time as the
     ``budget_key`` variant's run (compilation excluded), and the exact value_and_grad on the
     budget variant's final (force-closure) grasps."""
     run = dict(batch=args.batch, seed=args.seed, restarts=args.restarts, verbose=False)
@@ -186,35 +195,41 @@ def compare_variants(mesh, n: int, args, keys: list[str], budget_key: str) -> di
         keep = kept if key == budget_key else None
         same[key] = run_synthesis(mesh, n, steps=args.steps, keep=keep, **run, **VARIANTS[key][1])
         print(f"  {key} @ {args.steps}: {json.dumps(same[key])}", flush=True)
-    budget_s = same[budget_key]["step_ms_after_compile"] * args.steps / 1e3
-    timed = {budget_key: same[budget_key]}
+    budget_s = same[budget_key]["step_cpu_ms_after_compile"] * args.steps / 1e3
+    timed = {}
     for key in keys:
-        if key == budget_key:
+        steps = equal_time_steps(budget_s, same[key]["step_cpu_ms_after_compile"])
+        if steps == args.steps:
+            timed[key] = same[key]
             continue
-        steps = equal_time_steps(budget_s, same[key]["step_ms_after_compile"])
         timed[key] = run_synthesis(mesh, n, steps=steps, **run, **VARIANTS[key][1])
         print(f"  {key} @ {steps}: {json.dumps(timed[key])}", flush=True)
-    final = run_exact_gradient(mesh, n, args.batch, args.seed, grasps=kept[0])
+    final = {
+        name: run_exact_gradient(mesh, n, args.batch, args.seed, grasps=kept[0], options=o)
+        for name, o in (("scoring", None), ("in_loop", LOOP_SOLVER))
+    }
     return {
         "equal_steps": same,
         "equal_time": timed,
         "budget_variant": budget_key,
-        "budget_s": budget_s,
+        "budget_cpu_s": budget_s,
         "exact_gradient_final_grasps": final,
     }
 
 
 def _table(rows: dict, ref: str) -> list[str]:
     out = [
-        "| variant | steps | ms/step | compile s | FC | median Q | best Q | median vs ref |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| variant | steps | CPU ms/step | wall ms/step | compile s | FC | median Q | best Q "
+        "| median / first row's |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     base = rows[ref]["median_q"]
     for key, r in rows.items():
         out.append(
-            f"| {VARIANTS[key][0]} | {r['steps']} | {r['step_ms_after_compile']:.0f} "
-            f"| {r['compile_s']:.0f} | {100 * r['force_closure']:.0f} % | {r['median_q']:.4f} "
-            f"| {r['best_q']:.4f} | {r['median_q'] / base:.3f} |"
+            f"| {VARIANTS[key][0]} | {r['steps']} | {r['step_cpu_ms_after_compile']:.0f} "
+            f"| {r['step_ms_after_compile']:.0f} | {r['compile_s']:.0f} "
+            f"| {100 * r['force_closure']:.1f} % | {r['median_q']:.4f} | {r['best_q']:.4f} "
+            f"| {r['median_q'] / base:.2f} |"
         )
     return out
 
@@ -227,7 +242,9 @@ def write_exact_markdown(results: dict, path: str) -> None:
         "",
         f"batch {results['batch']}, {results['steps']} steps, restarts {results['restarts']}, "
         f"mu {results['mu']}, seed {results['seed']}, devices {results['devices']}. "
-        "ms/step after the first (compiling) chunk; 'median vs ref' against the first row.",
+        "Per step: after the first (compiling) chunk, in process CPU time (all threads) and in "
+        "wall time; compile: the first chunk's wall time beyond its steps. Timings on a shared "
+        "2-core machine under load from other jobs: wall times are noisy, CPU times less so.",
     ]
     for name in OBJECTS:
         if name not in results:
@@ -235,21 +252,25 @@ def write_exact_markdown(results: dict, path: str) -> None:
         row = results[name]
         g, f = row["exact_gradient"], row["exact_gradient_final_grasps"]
         ref = row["budget_variant"]
+        ref_cpu = row["equal_steps"][ref]["step_cpu_ms_after_compile"]
         lines += [
             "",
             f"## {name} ({row['contacts']} contacts)",
             "",
-            f"Exact Q + gradient (`jit(value_and_grad)`, {g['batch']} grasps): "
-            f"{g['step_ms']:.0f} ms on uniform random starts ({100 * g['force_closure']:.0f} % FC), "
-            f"{f['step_ms']:.0f} ms on the final grasps of '{VARIANTS[ref][0]}' "
-            f"({100 * f['force_closure']:.0f} % FC).",
+            f"Exact Q + gradient per step (`jit(value_and_grad)` of `ferrari_canny`, "
+            f"{g['batch']} grasps; CPU ms): {g['step_cpu_ms']:.0f} on uniform random starts "
+            f"({100 * g['force_closure']:.0f} % FC); on the final grasps of "
+            f"'{VARIANTS[ref][0]}' ({100 * f['scoring']['force_closure']:.0f} % FC) "
+            f"{f['scoring']['step_cpu_ms']:.0f} with the scoring options and "
+            f"{f['in_loop']['step_cpu_ms']:.0f} with the in-loop ones, against "
+            f"{ref_cpu:.0f} for a whole step of '{VARIANTS[ref][0]}'.",
             "",
             f"Equal steps ({results['steps']}):",
             "",
             *_table(row["equal_steps"], ref),
             "",
-            f"Equal time (the steps of '{VARIANTS[ref][0]}', {row['budget_s']:.1f} s "
-            "after compilation):",
+            f"Equal CPU time ({row['budget_cpu_s']:.0f} CPU s after compilation, the cost of "
+            f"'{VARIANTS[ref][0]}' at {results['steps']} steps):",
             "",
             *_table(row["equal_time"], ref),
         ]

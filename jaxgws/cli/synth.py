@@ -72,6 +72,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="inject the exact solver's minimiser every N steps (0: never; default 4)",
     )  # fmt: skip
     p.add_argument(
+        "--exact-phase", type=float, default=None, metavar="F",
+        help="share of the steps, at the end, in which force-closure grasps climb the exact Q "
+        "itself (0: never, 1: every step; default SynthesisOptions.exact_phase)",
+    )  # fmt: skip
+    p.add_argument(
         "--reseed-starts", type=int, default=16,
         help="fresh random directions per grasp every 5 steps (default 16)",
     )  # fmt: skip
@@ -125,6 +130,10 @@ def _check_args(args: argparse.Namespace) -> tuple[str, float]:
     check_number("--mu", args.mu, above=0.0)
     check_number("--torque-scale", args.torque_scale, minimum=0.0)
     check_number("--min-distance", args.min_distance, minimum=0.0)
+    if args.exact_phase is not None:
+        check_number("--exact-phase", args.exact_phase, minimum=0.0)
+        if args.exact_phase > 1:
+            raise CliError(f"--exact-phase must be <= 1, got {args.exact_phase}")
     if args.lr is not None:
         check_number("--lr", args.lr, above=0.0)
     _check_region(args)
@@ -173,6 +182,7 @@ def _optimize(args: argparse.Namespace, mesh, model: tuple[str, float]):
             region=_region(args),
             normals=args.normals,
             exact_every=args.exact_every,
+            **({} if args.exact_phase is None else {"exact_phase": args.exact_phase}),
             reseed_starts=args.reseed_starts,
             restarts=args.restarts,
             chunk=20,

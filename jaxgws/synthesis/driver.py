@@ -105,8 +105,9 @@ class SynthesisResult(NamedTuple):
       q: ``(batch,)`` Ferrari–Canny Q of the final grasps, re-scored with the exact solver.
       force_closure: ``(batch,)`` bool, whether the final grasp is force closure.
       q_history: ``(steps, batch)`` surrogate ``S`` at the start of each step (``= Q`` up to the
-        tracking accuracy on force-closure grasps, ``< 0`` outside force closure); a row that
-        ``restarts`` replaced continues from its parent's value.
+        tracking accuracy on force-closure grasps, ``< 0`` outside force closure; in the
+        ``exact_phase`` the exact Q on force-closure grasps); a row that ``restarts`` replaced
+        continues from its parent's value.
       surrogate: ``(batch,)`` surrogate at the start of the last step (``q_history[-1]``).
       feasible: ``(batch,)`` bool, whether the final grasp meets ``min_distance`` and ``region``
         (to 1e-9 m).

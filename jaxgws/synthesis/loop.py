@@ -9,7 +9,11 @@ Each step, for every grasp:
    of force closure descent alone reports small positive values for grasps whose Q is 0;
 2. takes the envelope (Danskin) gradient of ``S = s(u*)`` with respect to the contacts, the
    normals following them (:func:`jaxgws.synthesis.surrogate.envelope_value`): ``S = Q`` on
-   force-closure grasps and ``S < 0`` otherwise, so grasps outside force closure are pulled in;
+   force-closure grasps and ``S < 0`` otherwise, so grasps outside force closure are pulled in.
+   From step ``exact_from`` on (``exact_phase``), force-closure grasps take the exact Q and its
+   Danskin gradient from the exact solver instead (:func:`exact_objective`), the surrogate
+   staying for the others (Q = 0 there, with no gradient), and skipped while the whole batch is
+   force closure;
 3. normalises that gradient per grasp, adds the hinge penalties' gradients (``min_distance``,
    ``region``), lets the optax optimiser turn it into an update, clips it to one edge length in
    the tangent plane and walks back onto the surface (:func:`jaxgws.geometry.surface.project`).
