@@ -40,8 +40,8 @@ Per object:
   ``(q - lower)/lower``. The first ``--antipodal-nonfc`` candidates the solver scores 0 are
   certified too (a certified Q > 0 is a missed force-closure grasp).
 
-Grasps off by more than 1e-3 (or wrongly 0 / wrongly > 0) are saved to
-``/tmp/exactq_failures.npz``.
+Grasps off by more than 1e-3 (or wrongly 0 / wrongly > 0; in the antipodal pool, those not proved
+within 1e-3) are saved to ``/tmp/exactq_failures.npz`` (keys ``OBJECT_*``, ``OBJECT_antipodal_*``).
 
 Usage: ``python benchmarks/exact_q.py`` (defaults, ~25 min on 2 cores, half of it the antipodal
 pool), ``--quick`` (smoke run), ``--only-pool`` (the antipodal pool alone, written to
@@ -243,10 +243,11 @@ def _certify_one(contacts, normals, com):
 
 
 def _certify_at(contacts, normals, com, tol):
-    """Worker: (lower, upper, seconds) of ``certified_solve`` at relative gap ``tol``."""
-    t0 = time.perf_counter()
+    """Worker: (lower, upper, seconds, CPU seconds) of ``certified_solve`` at relative gap ``tol``
+    (CPU seconds: the process's, which other jobs on the machine do not inflate)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     s = reference.certified_solve(contacts, normals, com, mu=MU, torque_scale=TORQUE_SCALE, tol=tol)
-    return s.lower, s.upper, time.perf_counter() - t0
+    return s.lower, s.upper, time.perf_counter() - t0, time.process_time() - c0
 
 
 def _qhull_one(contacts, normals, com):
@@ -567,9 +568,10 @@ def draw_antipodal(name, args):
 
 
 def certify_pool(pool, contacts, normals, com, idx, tol) -> np.ndarray:
-    """``(len(idx), 3)`` lower, upper, seconds of ``certified_solve``; NaN where it crashed."""
+    """``(len(idx), 4)`` lower, upper, seconds, CPU seconds of ``certified_solve``; NaN where it
+    crashed."""
     got = pool.map(_certify_at, [(contacts[i], normals[i], com, tol) for i in idx])
-    return np.array([(np.nan,) * 3 if r is None else r for r in got]).reshape(len(idx), 3)
+    return np.array([(np.nan,) * 4 if r is None else r for r in got]).reshape(len(idx), 4)
 
 
 def excess_bounds(q, lower, upper):
@@ -588,9 +590,9 @@ class TwoStage(NamedTuple):
     """Certified brackets of solver-FC grasps, coarse first, refined where that left a threshold open.
 
     Attributes:
-      coarse: ``(k, 3)`` lower, upper, seconds at ``COARSE_TOL`` (NaN: the reference crashed).
+      coarse: ``(k, 4)`` lower, upper, seconds, CPU seconds at ``COARSE_TOL`` (NaN: crashed).
       certified: ``(k,)`` coarse upper > 0; ``lower``, ``upper`` ``(c,)``: the tightest brackets
-        of those; ``refined`` ``(c,)``: refined at ``FINE_TOL``, whose ``fine`` ``(r, 3)`` it holds.
+        of those; ``refined`` ``(c,)``: refined at ``FINE_TOL``, whose ``fine`` ``(r, 4)`` it holds.
     """
 
     coarse: np.ndarray
@@ -656,9 +658,10 @@ def run_pool(name, args, pool, failures):
     res["nonfc_zero"] = int(np.sum(z[:, 1] == 0))
     res["crashed"] = int(np.sum(np.isnan(s.coarse[:, 1])) + np.sum(np.isnan(z[:, 1])))
     res["t_nonfc"] = float(np.median(z[:, 2])) if len(zero) else np.nan
+    res["cpu"] = float(np.nansum(s.coarse[:, 3]) + np.nansum(s.fine[:, 3]) + np.nansum(z[:, 3]))
     _print_pool(res)
-    at_least = excess_bounds(q[fc[s.certified]], s.lower, s.upper)[0]
-    bad = at_least > THRESHOLDS[0]
+    at_least, at_most = excess_bounds(q[fc[s.certified]], s.lower, s.upper)
+    bad = at_most > THRESHOLDS[0]  # beyond 1e-3, or left open
     false_fc, missed = s.coarse[:, 1] == 0, z[:, 1] > 0
     wrong = np.concatenate([fc[s.certified][bad], fc[false_fc], zero[missed]])
     if len(wrong):
@@ -689,7 +692,8 @@ def _print_pool(res: dict) -> None:
         f"  solver 0: {res['nonfc_zero']}/{res['nonfc']} certified 0, {res['missed_fc']} "
         f"certified FC; certified per grasp (median): {res['t_coarse']:.3f} s coarse, "
         f"{fmt(res['t_fine'], '.3f')} s fine, {fmt(res['t_nonfc'] * 1e3, '.1f')} ms solver-0; "
-        f"{res['draw_time']:.0f} s sampling and scoring, {res['cert_wall']:.0f} s certifying",
+        f"{res['draw_time']:.0f} s sampling and scoring, {res['cert_wall']:.0f} s certifying "
+        f"({res['cpu']:.0f} CPU s)",
         flush=True,
     )
 
@@ -736,6 +740,10 @@ def pool_table(pools, args) -> str:
     row(
         f"section wall time: sampling and scoring / certifying on {args.pool_cores} processes (s)",
         lambda r: f"{r['draw_time']:.0f} / {r['cert_wall']:.0f}",
+    )
+    row(
+        f"certifying CPU time, all grasps (s) [/ {args.pool_cores}: its wall time on idle cores]",
+        lambda r: f"{r['cpu']:.0f} [{r['cpu'] / args.pool_cores:.0f}]",
     )
     head = "| metric | " + " | ".join(cols) + " |\n|---|" + "---|" * len(cols)
     lines = [
