@@ -218,3 +218,46 @@ def test_soft_fingers_are_optimised(sphere, sphere_run):
     assert hard[top] < 0.95 * cert.lower
     with pytest.raises(ValueError, match="contact_model"):
         optimize(sphere, 3, batch=2, steps=2, torsion=gamma)
+
+
+def test_exact_steps_gradient_matches_finite_differences(sphere):
+    """The exact-Q steps (``exact_phase``) climb the exact Q with its Danskin gradient, the normals
+    following the contacts: against ``ferrari_canny`` itself and its central differences along
+    tangent moves (faces held), on force-closure grasps of the sphere."""
+    import jax.numpy as jnp
+
+    from jaxgws import ferrari_canny
+    from jaxgws.geometry.sampling import sample_grasps
+    from jaxgws.geometry.surface import surface_arrays
+    from jaxgws.solver import SolverOptions
+    from jaxgws.synthesis.driver import SynthesisOptions, _as_region, _loop_setup
+    from jaxgws.synthesis.loop import _normals_of, _tangent, exact_objective
+
+    surf = surface_arrays(sphere, dtype=jnp.float64)
+    o = SynthesisOptions(exact_phase=1.0, exact_solver=SolverOptions())
+    prm, cfg = _loop_setup(o, _as_region(None), sphere, surf, 0.005, jnp.float64)
+    g = sample_grasps(sphere, 3, 64, method="antipodal", seed=2, mu=0.3)
+    faces = jnp.asarray(g.faces, jnp.int32)
+    contacts = jnp.asarray(g.contacts, jnp.float64)
+
+    def normals(c):
+        return jax.vmap(lambda ci, fi: _normals_of(ci, fi, surf, cfg.normals))(c, faces)
+
+    def q_of(c):
+        return np.asarray(ferrari_canny(c, normals(c), sphere.com, mu=0.3))
+
+    q, closure, grad = jax.jit(exact_objective, static_argnums=(4,))(
+        contacts, faces, surf, prm, cfg
+    )
+    fc = np.flatnonzero(q_of(contacts) > 1e-3)  # the batch keeps one shape: one compile each
+    assert fc.size >= 4
+    np.testing.assert_allclose(q, q_of(contacts), rtol=1e-9, atol=1e-15)
+    assert np.all(np.asarray(closure)[fc])
+    # A random tangent move of every contact (Q is smooth there away from the rare kink changes).
+    rng = np.random.default_rng(0)
+    move = np.asarray(_tangent(jnp.asarray(rng.normal(size=contacts.shape)), normals(contacts)))
+    h = 1e-6
+    fd = (q_of(contacts + h * move) - q_of(contacts - h * move)) / (2 * h)
+    ad = np.sum(np.asarray(grad) * move, axis=(1, 2))
+    assert np.all(np.isfinite(np.asarray(grad)))
+    np.testing.assert_allclose(ad[fc], fd[fc], rtol=1e-4, atol=1e-6 * np.abs(fd[fc]).max())
