@@ -11,8 +11,9 @@ from jaxgws.synthesis import SynthesisResult, optimize
 
 BATCH, STEPS = 8, 40
 # Light settings: the exact solver only re-scores at the end (compiling it inside the loop as well
-# would double the test time); the benchmark runs the defaults.
-LIGHT = {"exact_every": 0, "reseed_starts": 8, "lr": 0.005}
+# would double the test time; the exact steps' gradient is tested on its own below); the benchmark
+# runs the defaults.
+LIGHT = {"exact_every": 0, "exact_phase": 0.0, "reseed_starts": 8, "lr": 0.005}
 
 
 def surface_distance(tm: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
@@ -138,7 +139,7 @@ def test_cli_synth_writes_npz_and_figures(tmp_path, sphere):
     out = tmp_path / "best.npz"
     argv = ["synth", "--mesh", str(mesh_file), "--contacts", "3", "--batch", str(BATCH)]
     argv += ["--steps", str(STEPS), "--keep", "2", "-o", str(out), "--quiet"]
-    argv += ["--exact-every", "0", "--reseed-starts", "8", "--lr", "0.005"]
+    argv += ["--exact-every", "0", "--exact-phase", "0", "--reseed-starts", "8", "--lr", "0.005"]
     assert main(argv) == 0
     with np.load(out) as d:
         assert d["contacts"].shape == (2, 3, 3) and d["normals"].shape == (2, 3, 3)

@@ -57,7 +57,9 @@ class SynthesisOptions(NamedTuple):
       exact_phase: share of the steps, at the end, in which force-closure grasps climb the exact
         Q with its Danskin gradient (:func:`jaxgws.synthesis.loop.exact_objective`) instead of
         the surrogate; grasps outside force closure (Q = 0, no gradient) keep the surrogate
-        (0: never; 1: every step).
+        (0: never; 1, the default: every step). The exact gradient costs about twice the
+        surrogate's step and compiles the solver into the loop, and reaches higher Q in as many
+        steps and at least as high in as much time (``benchmarks/results/synthesis_exact.md``).
       exact_solver: :class:`jaxgws.solver.SolverOptions` of those exact-Q steps (default the
         in-loop light settings, :data:`jaxgws.synthesis.loop.LOOP_SOLVER`; ``SolverOptions()``,
         the scoring defaults, costs about twice as much per step).
@@ -87,7 +89,7 @@ class SynthesisOptions(NamedTuple):
     reseed_every: int = 5
     reseed_starts: int = 16
     exact_every: int = 4
-    exact_phase: float = 0.0
+    exact_phase: float = 1.0
     exact_solver: SolverOptions = LOOP_SOLVER
     restarts: int = 8
     restart_fraction: float = 0.25
