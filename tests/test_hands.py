@@ -1,5 +1,7 @@
 """jaxgws.hands: MJCF loading, MJX kinematics, the object's distance field, the synthesis loop."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -145,7 +147,7 @@ def test_exact_q_energy_gradient_reaches_wrist_and_joints(allegro, mustard):
     u = u / jnp.linalg.norm(u)
 
     def energy(p):
-        return L._energy_one(p, u, 1.0, allegro, field, st, (opts, "exact_q"))[0]
+        return L._energy_one(p, u, 1.0, True, allegro, field, st, (opts, "exact_q"))[0]
 
     both = jax.jit(jax.value_and_grad(energy))  # one program for the gradient and the values
     grad = both(prm)[1]
@@ -163,6 +165,28 @@ def test_exact_q_energy_gradient_reaches_wrist_and_joints(allegro, mustard):
             lo = prm._replace(**{name: jnp.asarray(x - eps * (np.arange(x.size) == k))})
             fd = (float(f(hi)) - float(f(lo))) / (2 * eps)
             np.testing.assert_allclose(g[k], fd, rtol=1e-3, atol=1e-6)
+
+
+def test_exact_phase_starts_with_the_frictionless_energy(allegro, mustard):
+    opts = HandSynthesisOptions(nodes=24, steps=200, exact_phase=0.3)
+    assert L._first_exact(opts) == 140
+    assert L._first_exact(opts._replace(exact_phase=1.0)) == 0
+    field = build_field(mustard, nodes=24)
+    st = L._static(allegro, mustard, opts)
+    prm = jax.tree_util.tree_map(
+        lambda x: x[0], L._params(initial_poses(allegro, mustard, 1, 2, 0.02), allegro)
+    )
+    u = jnp.zeros(6).at[0].set(1.0)
+
+    def energies(kind):  # one program per energy, both phases (MJX run eagerly is slow)
+        one = functools.partial(L._energy_one, hand=allegro, field=field, st=st, cfg=(opts, kind))
+        return jax.jit(jax.vmap(lambda e: one(prm, u, 2.0, e)[0]))(jnp.array([False, True]))
+
+    exact, plain = np.asarray(energies("exact_q")), np.asarray(energies("frictionless"))
+    np.testing.assert_allclose([exact[0], plain[1]], plain[0], rtol=1e-12)
+    assert abs(exact[1] - exact[0]) > 1e-6 * abs(exact[0])  # Q at u takes over
+    with pytest.raises(ValueError, match="exact_phase"):
+        synthesize(allegro, mustard, batch=1, options=opts._replace(exact_phase=1.5))
 
 
 def test_bad_input(allegro, mustard, tmp_path):

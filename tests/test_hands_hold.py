@@ -118,6 +118,50 @@ def box():
     return load_mesh("004_sugar_box")
 
 
+def test_default_pieces_follow_the_box_within_2mm(box, cache):
+    # The hull decimation must keep the box's corners: fingers there touch the pieces, not air.
+    import trimesh
+
+    pieces = dec.decompose(box, cache_dir=cache)
+    points, _ = trimesh.sample.sample_surface(box.trimesh, 600, seed=0)
+    inside = np.full(len(points), -np.inf)
+    for v, f in zip(pieces.vertices, pieces.faces, strict=True):
+        depth = trimesh.proximity.signed_distance(trimesh.Trimesh(v, f), points)
+        inside = np.maximum(inside, depth)
+    assert -inside.min() < 0.002  # no surface point more than 2 mm outside every piece
+
+
+def test_inward_direction_is_the_surface_normal_apart_and_overlapping():
+    import mujoco
+
+    xml = (
+        "<mujoco><worldbody><geom type='box' size='0.05 0.05 0.05'/>"
+        "<body pos='0.055 0.04 0'><freejoint/><geom type='sphere' size='0.012'/></body>"
+        "</worldbody></mujoco>"
+    )
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    com = np.zeros(3)  # off the sphere's face normal: the old fallback pushed towards it
+    for x in (0.07, 0.058, 0.052):  # 8 mm apart, 1 and 7 mm into the box
+        data.qpos[0] = x
+        mujoco.mj_forward(model, data)
+        segment = np.zeros(6)
+        dist = mujoco.mj_geomDistance(model, data, 1, 0, 0.05, segment)
+        assert np.sign(dist) == np.sign(x - 0.062)
+        np.testing.assert_allclose(hold.inward(dist, segment, com), [-1.0, 0, 0], atol=1e-6)
+
+
+def test_ramp_schedule_reaches_the_squeeze_halfway_and_keeps_every_step():
+    for steps in (0, 3, 10, 125, 501):
+        pieces = hold.ramp_schedule(steps)
+        shares = [share for share, _ in pieces]
+        assert sum(n for _, n in pieces) == steps
+        assert shares[-1] == 1.0 and np.all(np.diff(shares) >= 0)
+    pieces = hold.ramp_schedule(125)
+    ramp_steps = sum(n for share, n in pieces[:-1])
+    assert 0.4 * 125 <= ramp_steps <= 0.5 * 125 and pieces[0][0] < 0.1
+
+
 def test_jaw_across_the_box_holds_off_centre_turns_open_jaw_away_drops(jaw, box, cache):
     good = _jaw_on_box(box)
     # 7 cm above the com, the weight along y twists the box about the pads' normal: torsional

@@ -44,7 +44,7 @@ class DecomposeOptions(NamedTuple):
     resolution: int = 1000
     mcts_iterations: int = 60
     mcts_nodes: int = 10
-    max_hull_vertices: int = 128
+    max_hull_vertices: int = 512
     seed: int = 0
 
 

@@ -9,7 +9,9 @@ Protocol (MuJoCo C, one scene per hand and object, grasps run one after another)
    the hand frame to the object frame) and its joints start at the pose's values. The position
    actuators' targets close the hand past the contacts: the joint change (damped least squares on
    the contact geoms' Jacobians) that would move each contact geom within reach to ``squeeze``
-   metres beyond its nearest point of the object (MuJoCo's ``mj_geomDistance``).
+   metres beyond its nearest point of the object (MuJoCo's ``mj_geomDistance``), along the
+   inward normal there. The targets ramp from the pose to the squeeze over the first half of the
+   settle time (a jump would swing the underdamped servos into the object).
 3. Every contact has sliding friction ``friction`` (the hand's torsional and rolling coefficients
    stay as its file sets them); elliptic cones, ``impratio``, the implicit-fast integrator at
    ``timestep``. No gravity acts on the hand (its actuators hold it); the object's weight is a force
@@ -243,6 +245,28 @@ def _nearest_on_object(scene: HoldScene, data: Any, geom: int) -> tuple[float, n
     return best, segment
 
 
+def inward(dist: float, segment: np.ndarray, com: np.ndarray) -> np.ndarray:
+    """Unit direction into the object at a hand geom, from ``mj_geomDistance``'s result.
+
+    The segment runs hand -> object while the geoms are apart and object surface -> out of the
+    object while they overlap: signed by the distance it is the inward normal either way. Only
+    when the geoms just touch (no segment) does it fall back to the direction of the com.
+    """
+    towards = np.sign(dist) * (segment[3:] - segment[:3])
+    if abs(dist) <= 1e-6 or np.linalg.norm(towards) < 1e-9:
+        towards = com - segment[:3]
+    return towards / max(np.linalg.norm(towards), 1e-12)
+
+
+def ramp_schedule(settle_steps: int, chunk: int = 5) -> list[tuple[float, int]]:
+    """``(fraction of the squeeze, steps)`` pieces of the settle: the targets move from the pose
+    to the squeeze in ``chunk``-step increments over the first half, then stay there."""
+    ramp = settle_steps // (2 * chunk)
+    pieces = [(k / ramp, chunk) for k in range(1, ramp + 1)]
+    rest = settle_steps - ramp * chunk
+    return pieces + ([(1.0, rest)] if rest or not pieces else [])
+
+
 def _squeeze_targets(scene: HoldScene, data: Any, joints: np.ndarray, depth: float) -> np.ndarray:
     """Joint targets moving each contact geom ``depth`` past the object surface (damped LSQ)."""
     import mujoco
@@ -253,10 +277,7 @@ def _squeeze_targets(scene: HoldScene, data: Any, joints: np.ndarray, depth: flo
         dist, seg = _nearest_on_object(scene, data, geom)
         if dist >= _REACH_M:  # nothing to press on within reach
             continue
-        towards = seg[3:] - seg[:3]
-        if dist <= 1e-6 or np.linalg.norm(towards) < 1e-9:  # touching: push towards the com
-            towards = data.xipos[scene.object_body] - seg[:3]
-        towards /= max(np.linalg.norm(towards), 1e-12)
+        towards = inward(dist, seg, data.xipos[scene.object_body])
         mujoco.mj_jac(scene.model, data, jacp, None, seg[:3], scene.model.geom_bodyid[geom])
         rows.append(jacp[:, scene.joint_dof].copy())
         goals.append((max(dist, 0.0) + depth) * towards)
@@ -309,10 +330,13 @@ def _settle(scene: HoldScene, data: Any, pose: tuple, opts: HoldOptions) -> np.n
     mujoco.mj_forward(scene.model, data)
     driven = scene.joint_ctrl >= 0
     targets = _squeeze_targets(scene, data, joints, opts.squeeze)
-    data.ctrl[scene.joint_ctrl[driven]] = targets[driven]
     settle_steps = round(opts.settle_s / opts.timestep)
-    if settle_steps:
-        mujoco.mj_step(scene.model, data, nstep=settle_steps)
+    # The targets move from the pose to the squeeze over the first half of the settle time: a jump
+    # would swing the fingers (underdamped servos) into the object and knock it before all touch.
+    for share, steps in ramp_schedule(settle_steps):
+        data.ctrl[scene.joint_ctrl[driven]] = (joints + (targets - joints) * share)[driven]
+        if steps:
+            mujoco.mj_step(scene.model, data, nstep=steps)
     kind = mujoco.mjtState.mjSTATE_INTEGRATION
     state = np.empty(mujoco.mj_stateSize(scene.model, kind))
     mujoco.mj_getState(scene.model, data, state, kind)

@@ -57,6 +57,11 @@ class HandSynthesisOptions(NamedTuple):
       steps: optimisation steps.
       lr: Adam learning rate (wrist position in cm, quaternion, joint logits).
       exact_every: steps between exact-solver directions (1: every step).
+      exact_phase: share of the final steps whose quality term is the exact Q (``exact_q``
+        energy); the steps before it use the frictionless term, which brings the contacts into
+        a balanced configuration cheaply, and skip the exact solver (1: exact Q throughout).
+      balance: weight of the frictionless term kept beside the exact Q in the exact phase (the
+        hold test's squeeze presses every contact alike: unbalanced normals push the object).
       mu: friction coefficient of Q.
       torque_scale: lam (1/m); None: ``1 / mesh.length``.
       w_q, w_distance, w_penetration: energy weights (distances in m) at the first step.
@@ -69,6 +74,8 @@ class HandSynthesisOptions(NamedTuple):
     steps: int = 200
     lr: float = 0.05
     exact_every: int = 10
+    exact_phase: float = 1.0
+    balance: float = 0.0
     mu: float = 0.5
     torque_scale: float | None = None
     w_q: float = 10.0
@@ -158,11 +165,15 @@ def _frictionless(g: Grasp) -> jax.Array:
     return -jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
 
 
-def _energy_one(prm: _Params, u, grow, hand: Hand, field: Field, st: _Static, cfg):
+def _energy_one(prm: _Params, u, grow, exact, hand: Hand, field: Field, st: _Static, cfg):
     opts, energy = cfg
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
     g = _grasp(contacts, normals, st)
-    score = envelope_value(u, g, LINF) if energy == "exact_q" else _frictionless(g)
+    if energy == "exact_q":
+        balance = _frictionless(g)
+        score = jnp.where(exact, envelope_value(u, g, LINF) + opts.balance * balance, balance)
+    else:
+        score = _frictionless(g)
     total = (
         -opts.w_q * score
         + grow * opts.w_distance * jnp.sum(jnp.abs(gaps))
@@ -191,25 +202,35 @@ def _directions(prm: _Params, hand: Hand, field: Field, st: _Static) -> jax.Arra
     return jax.vmap(one)(prm)
 
 
+def _first_exact(opts: HandSynthesisOptions) -> int:
+    """Index of the first step of the exact phase."""
+    return int(round(opts.steps * (1.0 - opts.exact_phase)))
+
+
 def _make_run(hand: Hand, optimizer, cfg):
     opts, energy = cfg
 
-    def batch_energy(prm, u, grow, field, st):
-        e, aux = jax.vmap(_energy_one, in_axes=(0, 0, None, None, None, None, None))(
-            prm, u, grow, hand, field, st, cfg
+    first_exact = _first_exact(opts)
+
+    def batch_energy(prm, u, grow, exact, field, st):
+        e, aux = jax.vmap(_energy_one, in_axes=(0, 0, None, None, None, None, None, None))(
+            prm, u, grow, exact, hand, field, st, cfg
         )
         return jnp.sum(e), aux
 
     def step(carry, index):
         prm, opt_state, u, field, st = carry
+        exact = index >= first_exact
         if energy == "exact_q":
             u = jax.lax.cond(
-                index % opts.exact_every == 0,
+                exact & ((index - first_exact) % opts.exact_every == 0),
                 lambda: _directions(prm, hand, field, st),
                 lambda: u,
             )
         grow = 1.0 + opts.ramp * index / max(opts.steps - 1, 1)
-        (_, aux), grad = jax.value_and_grad(batch_energy, has_aux=True)(prm, u, grow, field, st)
+        (_, aux), grad = jax.value_and_grad(batch_energy, has_aux=True)(
+            prm, u, grow, exact, field, st
+        )
         updates, opt_state = optimizer.update(grad, opt_state, prm)
         prm = optax.apply_updates(prm, updates)
         return (prm, opt_state, u, field, st), aux[0].mean()
@@ -396,6 +417,8 @@ def synthesize(
     opts = HandSynthesisOptions() if options is None else options
     if opts.steps < 0 or opts.exact_every < 1:
         raise ValueError("options: steps must be >= 0 and exact_every >= 1")
+    if not 0.0 <= opts.exact_phase <= 1.0:
+        raise ValueError(f"options.exact_phase must be in [0, 1], got {opts.exact_phase}")
     wall0 = time.perf_counter()
     field = _field_cached(mesh, int(opts.nodes))
     st = _static(hand, mesh, opts)
