@@ -7,10 +7,10 @@ For each hand (Allegro, parallel jaw) and YCB object, in one run on one machine:
   (``|| G c ||``, unit normal forces) in place of Q;
 - ``sampled``: :func:`jaxgws.hands.sample_poses`, random feasible poses ranked by Q.
 
-Each method gets ``batch`` grasps. Per method: wall time per grasp (the loop's own ``wall_s``; with
+Each method gets ``batch`` grasps. Per method: wall time per grasp (the loop's own ``wall_s``)
+and CPU seconds per grasp (``time.process_time`` of the call: independent of other jobs); with
 ``--warm`` a first call of the same shape compiles, into XLA's disk cache, and the second is
-timed), share of force-closure
-grasps, median and best exact Q (L-inf, mu 0.5, lam = 1 / object size: the loop's defaults), the
+timed. Then the share of force-closure grasps, median and best exact Q (L-inf, mu 0.5, lam = 1 / object size: the loop's defaults), the
 largest penetration of the hand's collision spheres (mm), and the share that holds in the MuJoCo
 hold test (:mod:`jaxgws.hands.hold`, default protocol). Writes
 ``benchmarks/results/hand_synthesis.json`` as ``{hand: {object: {method: {...}}}}`` and a Markdown
@@ -53,11 +53,14 @@ def run_method(hand, mesh, method: str, args: argparse.Namespace) -> dict:
     options = (
         HandSynthesisOptions() if args.steps is None else HandSynthesisOptions(steps=args.steps)
     )
-    first = time.perf_counter()
+    first, first_cpu = time.perf_counter(), time.process_time()
     res = _call(hand, mesh, method, args.batch, args.seed, options)
-    first = time.perf_counter() - first
+    first, first_cpu = time.perf_counter() - first, time.process_time() - first_cpu
+    cpu = first_cpu
     if args.warm:  # same shapes, another seed: compiled programs are reused
+        cpu = time.process_time()
         res = _call(hand, mesh, method, args.batch, args.seed + 1, options)
+        cpu = time.process_time() - cpu
     start = time.perf_counter()
     held = hold_test(hand, mesh, res.poses, HoldOptions())
     hold_s = time.perf_counter() - start
@@ -73,6 +76,8 @@ def run_method(hand, mesh, method: str, args: argparse.Namespace) -> dict:
         "batch": args.batch,
         "timed_after_compile": bool(args.warm),
         "first_call_s": first,
+        "first_call_cpu_s": first_cpu,
+        "cpu_s_per_grasp": cpu / args.batch,  # CPU seconds of this process (all its threads)
         "median_penetration_mm": float(np.median(pen_mm)),
         "hold_of_penetration_le_2mm": float(held.holds[pen_mm <= 2.0].mean())
         if np.any(pen_mm <= 2.0)
@@ -84,7 +89,7 @@ def run_method(hand, mesh, method: str, args: argparse.Namespace) -> dict:
 def table(results: dict) -> str:
     head = (
         "| hand | object | method | hold | force closure | median Q | best Q | "
-        "max pen. (mm) | s/grasp |\n|---|---|---|---|---|---|---|---|---|\n"
+        "max pen. (mm) | s/grasp | CPU s/grasp |\n|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for hand, objects in results.items():
@@ -93,7 +98,7 @@ def table(results: dict) -> str:
                 rows.append(
                     f"| {hand} | {obj} | {method} | {r['hold']:.0%} | {r['force_closure']:.0%} | "
                     f"{r['median_q']:.3g} | {r['best_q']:.3g} | {r['max_penetration_mm']:.1f} | "
-                    f"{r['s_per_grasp']:.3f} |"
+                    f"{r['s_per_grasp']:.3f} | {r.get('cpu_s_per_grasp', float('nan')):.3f} |"
                 )
     return head + "\n".join(rows) + "\n"
 

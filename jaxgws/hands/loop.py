@@ -10,7 +10,10 @@ its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
   mesh's inward normals there) in its signed form (:func:`jaxgws.synthesis.surrogate.envelope_value` at the
   exact solver's minimising direction, recomputed every ``exact_every`` steps): ``= Q`` inside
   force closure, ``<= 0`` outside, with the envelope gradient; ``energy="frictionless"`` uses
-  DexGraspNet's ``-|| sum_i (n_i, lam r_i x n_i) ||`` (unit normal forces) in its place;
+  DexGraspNet's ``-|| sum_i (n_i, lam r_i x n_i) ||`` (unit normal forces) in its place. With
+  ``exact_phase < 1`` the exact-Q energy uses that frictionless term in the steps before its
+  exact phase (the last ``exact_phase`` share of the steps), and ``balance`` times it beside Q
+  in the exact phase;
 - ``d_i``: signed gap between contact geom ``i`` and the surface (:mod:`jaxgws.hands.field`);
 - the last term: penetration of the spheres covering every collision geom of the hand.
 
@@ -40,7 +43,6 @@ from jaxgws.hands.kinematics import (
     contact_spheres,
     forward,
     geom_frames,
-    local_frames,
 )
 from jaxgws.hands.model import Hand
 from jaxgws.solver import SolverOptions, ferrari_canny, solve_direction
@@ -74,8 +76,8 @@ class HandSynthesisOptions(NamedTuple):
     steps: int = 200
     lr: float = 0.05
     exact_every: int = 10
-    exact_phase: float = 1.0
-    balance: float = 0.0
+    exact_phase: float = 0.3
+    balance: float = 1.0
     mu: float = 0.5
     torque_scale: float | None = None
     w_q: float = 10.0
@@ -169,11 +171,12 @@ def _energy_one(prm: _Params, u, grow, exact, hand: Hand, field: Field, st: _Sta
     opts, energy = cfg
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
     g = _grasp(contacts, normals, st)
-    if energy == "exact_q":
-        balance = _frictionless(g)
-        score = jnp.where(exact, envelope_value(u, g, LINF) + opts.balance * balance, balance)
+    balance = _frictionless(g)
+    if energy != "exact_q" or exact is False:  # a Python bool: the other branch is not traced
+        score = balance
     else:
-        score = _frictionless(g)
+        score = envelope_value(u, g, LINF) + opts.balance * balance
+        score = score if exact is True else jnp.where(exact, score, balance)
     total = (
         -opts.w_q * score
         + grow * opts.w_distance * jnp.sum(jnp.abs(gaps))
@@ -212,10 +215,11 @@ def _make_run(hand: Hand, optimizer, cfg):
 
     first_exact = _first_exact(opts)
 
-    def batch_energy(prm, u, grow, exact, field, st):
-        e, aux = jax.vmap(_energy_one, in_axes=(0, 0, None, None, None, None, None, None))(
-            prm, u, grow, exact, hand, field, st, cfg
-        )
+    def batch_energy(prm, u, grow, field, st, exact):
+        def one(p, v):
+            return _energy_one(p, v, grow, exact, hand, field, st, cfg)
+
+        e, aux = jax.vmap(one)(prm, u)
         return jnp.sum(e), aux
 
     def step(carry, index):
@@ -228,9 +232,15 @@ def _make_run(hand: Hand, optimizer, cfg):
                 lambda: u,
             )
         grow = 1.0 + opts.ramp * index / max(opts.steps - 1, 1)
-        (_, aux), grad = jax.value_and_grad(batch_energy, has_aux=True)(
-            prm, u, grow, exact, field, st
-        )
+        value_grad = jax.value_and_grad(batch_energy, has_aux=True)
+        if energy == "exact_q" and first_exact > 0:  # frictionless steps skip the envelope
+            (_, aux), grad = jax.lax.cond(
+                exact,
+                lambda: value_grad(prm, u, grow, field, st, True),
+                lambda: value_grad(prm, u, grow, field, st, False),
+            )
+        else:
+            (_, aux), grad = value_grad(prm, u, grow, field, st, energy == "exact_q")
         updates, opt_state = optimizer.update(grad, opt_state, prm)
         prm = optax.apply_updates(prm, updates)
         return (prm, opt_state, u, field, st), aux[0].mean()
@@ -296,8 +306,8 @@ def hand_axes(hand: Hand) -> tuple[np.ndarray, np.ndarray]:
     The approach axis points from the root origin to the grasp centre, except for the bundled
     Allegro hand, whose palm faces +x.
     """
-    # Jitted: MJX kinematics run eagerly dispatch op by op (seconds per call).
-    frames = jax.jit(lambda q: local_frames(hand, q))(jnp.asarray(hand.default_open))
+    # The hand's cached jitted kinematics (a fresh jit here would recompile on every call).
+    frames = forward(hand, HandPose(np.zeros(3), np.array([1.0, 0, 0, 0]), hand.default_open))
     centre = np.asarray(frames.pos)[list(hand.contact_geoms)].mean(axis=0)
     if hand.name == "allegro":
         return centre, np.array([1.0, 0.0, 0.0])
