@@ -265,6 +265,7 @@ def test_cli_hand_writes_grasps_best_first_and_a_picture(jaw, box, tmp_path, mon
         (["--box", "0", "0", "0", "1", "1", "1"], "--box is for contact-level"),
         (["--density", "-1"], "--density must be > 0"),
         (["--keep", "0"], "--keep must be >= 1"),
+        (["--exact-phase", "1.5"], "--exact-phase must be in [0, 1]"),
     ],
 )
 def test_cli_hand_errors_are_one_line(extra, message, tmp_path, capsys):
@@ -285,6 +286,31 @@ def test_cli_hand_errors_are_one_line(extra, message, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err, err
     assert not (tmp_path / "g.npz").exists()
+
+
+def test_cli_hand_passes_exact_phase_to_the_loop(monkeypatch):
+    import argparse
+
+    from jaxgws import hands
+    from jaxgws.hands import cli as hand_cli
+
+    seen = {}
+    monkeypatch.setattr(hands, "synthesize", lambda *a, options, **k: seen.setdefault("o", options))
+    args = argparse.Namespace(
+        steps=40, mu=0.5, torque_scale=None, lr=None, exact_phase=0.6, method="exact_q",
+        batch=2, seed=0,
+    )  # fmt: skip
+    hand_cli._synthesize(args, None, None)
+    assert seen["o"].exact_phase == 0.6 and seen["o"].steps == 40
+    seen.clear()
+    hand_cli._synthesize(_without_phase(args), None, None)
+    assert seen["o"].exact_phase == hands.HandSynthesisOptions().exact_phase
+
+
+def _without_phase(args):
+    import argparse
+
+    return argparse.Namespace(**{**vars(args), "exact_phase": None})
 
 
 def test_cli_contact_names_need_a_hand(tmp_path, capsys):

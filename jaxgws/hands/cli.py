@@ -95,6 +95,8 @@ def _check(args: argparse.Namespace) -> None:
         check_number("--torque-scale", args.torque_scale, above=0.0)
     if args.lr is not None:
         check_number("--lr", args.lr, above=0.0)
+    if args.exact_phase is not None and not 0.0 <= args.exact_phase <= 1.0:
+        raise CliError(f"--exact-phase must be in [0, 1], got {args.exact_phase}")
     if not args.output.endswith(".npz"):
         raise CliError(f"--output must end in .npz, got {args.output}")
     check_output(args.output)
@@ -124,6 +126,8 @@ def _synthesize(args: argparse.Namespace, hand, mesh):
     fields = dict(steps=args.steps, mu=args.mu, torque_scale=args.torque_scale)
     if args.lr is not None:
         fields["lr"] = args.lr
+    if args.exact_phase is not None:  # the exact-Q energy's share of steps with the exact Q
+        fields["exact_phase"] = args.exact_phase
     options = HandSynthesisOptions()._replace(**fields)
     if args.method == "sampled":
         return sample_poses(hand, mesh, args.batch, args.seed, options=options)
