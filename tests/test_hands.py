@@ -120,6 +120,27 @@ def test_field_against_trimesh(mustard):
     assert np.all(np.einsum("ij,ij->i", grad, n) < -0.5)
 
 
+def test_query_distance_is_the_distance_of_query(mustard):
+    from jaxgws.hands.field import query_distance
+
+    field = build_field(mustard, nodes=12)
+    rng = np.random.default_rng(4)
+    lo, hi = mustard.trimesh.bounds
+    pts = jnp.asarray(rng.uniform(lo - 0.1, hi + 0.1, (64, 3)))  # some beyond the grid
+    both = jax.jit(
+        lambda x: (
+            query(field, x).distance,
+            query_distance(field, x),
+            jax.grad(lambda y: jnp.sum(query(field, y).distance))(x),
+            jax.grad(lambda y: jnp.sum(query_distance(field, y)))(x),
+        )
+    )
+    full, alone, g_full, g_alone = (np.asarray(a) for a in both(pts))
+    assert np.ptp(full) > 0.05
+    np.testing.assert_allclose(alone, full, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(g_alone, g_full, rtol=1e-12, atol=1e-15)
+
+
 def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
     # The frictionless energy keeps this test cheap (no exact solver compiled into the loop);
     # the exact-Q energy's gradient chain is checked below, the re-scored Q here is exact.

@@ -117,7 +117,24 @@ def build_field(mesh: Any, *, nodes: int = 56, margin: float = 0.05) -> Field:
 
 def query(field: Field, x: jax.Array) -> Nearest:
     """Trilinear :class:`Nearest` of points ``x`` ``(..., 3)`` (jit, vmap and grad safe)."""
-    shape = jnp.asarray(field.table.shape[:3])
+    value, extra = _trilinear(field.table, field, x)
+    normal = value[..., 4:]
+    nsq = jnp.sum(normal * normal, axis=-1, keepdims=True)
+    nok = nsq > 1e-20
+    normal = jnp.where(nok, normal / jnp.sqrt(jnp.where(nok, nsq, 1.0)), 0.0)
+    return Nearest(value[..., 0] + extra, value[..., 1:4], normal)
+
+
+def query_distance(field: Field, x: jax.Array) -> jax.Array:
+    """The distance of :func:`query` alone: one table channel to gather instead of seven."""
+    value, extra = _trilinear(field.table[..., :1], field, x)
+    return value[..., 0] + extra
+
+
+def _trilinear(table: jax.Array, field: Field, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Trilinear values of ``table`` (the field's grid, any channels) at ``x`` and the distance
+    from ``x`` back to the grid (0 inside it)."""
+    shape = jnp.asarray(table.shape[:3])
     rel = (x - field.origin) / field.spacing
     clamped = jnp.clip(rel, 0.0, (shape - 1).astype(rel.dtype))
     # Points beyond the grid: the clamped node's distance plus the way back to the grid.
@@ -127,14 +144,10 @@ def query(field: Field, x: jax.Array) -> Nearest:
     extra = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
     base = jnp.clip(jnp.floor(clamped).astype(jnp.int32), 0, shape - 2)
     frac = clamped - base
-    value = jnp.zeros(x.shape[:-1] + (7,), x.dtype)
+    value = jnp.zeros(x.shape[:-1] + table.shape[3:], x.dtype)
     for corner in range(8):
         bits = jnp.asarray([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
         idx = base + bits
         w = jnp.prod(jnp.where(bits == 1, frac, 1.0 - frac), axis=-1)
-        value = value + w[..., None] * field.table[idx[..., 0], idx[..., 1], idx[..., 2]]
-    normal = value[..., 4:]
-    nsq = jnp.sum(normal * normal, axis=-1, keepdims=True)
-    nok = nsq > 1e-20
-    normal = jnp.where(nok, normal / jnp.sqrt(jnp.where(nok, nsq, 1.0)), 0.0)
-    return Nearest(value[..., 0] + extra, value[..., 1:4], normal)
+        value = value + w[..., None] * table[idx[..., 0], idx[..., 1], idx[..., 2]]
+    return value, extra

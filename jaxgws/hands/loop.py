@@ -35,7 +35,7 @@ import numpy as np
 import optax
 
 from jaxgws.grasp import Grasp
-from jaxgws.hands.field import Field, build_field, exact_query, query
+from jaxgws.hands.field import Field, build_field, exact_query, query, query_distance
 from jaxgws.hands.kinematics import (
     HandPose,
     body_spheres,
@@ -150,8 +150,8 @@ def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
     near = query(field, contact_spheres(hand, frames))
     gaps = (near.distance - st.contact_radius)[st.contact_index]
     pick = jnp.take_along_axis(st.contact_index, jnp.argmin(gaps, axis=1)[:, None], axis=1)[:, 0]
-    body = query(field, body_spheres(hand, frames))
-    pen = jnp.maximum(st.body_radius - body.distance, 0.0)
+    body = query_distance(field, body_spheres(hand, frames))  # penetration needs no normals
+    pen = jnp.maximum(st.body_radius - body, 0.0)
     return near.point[pick], near.normal[pick], jnp.min(gaps, axis=1), pen
 
 
