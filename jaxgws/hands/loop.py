@@ -75,7 +75,7 @@ class HandSynthesisOptions(NamedTuple):
 
     steps: int = 200
     lr: float = 0.05
-    exact_every: int = 10
+    exact_every: int = 20
     exact_phase: float = 0.3
     balance: float = 1.0
     mu: float = 0.5
