@@ -73,7 +73,7 @@ class HandSynthesisOptions(NamedTuple):
       nodes: grid nodes per axis of the object's distance field.
     """
 
-    steps: int = 200
+    steps: int = 300
     lr: float = 0.05
     exact_every: int = 20
     exact_phase: float = 0.3
