@@ -10,7 +10,10 @@ its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
   mesh's inward normals there) in its signed form (:func:`jaxgws.synthesis.surrogate.envelope_value` at the
   exact solver's minimising direction, recomputed every ``exact_every`` steps): ``= Q`` inside
   force closure, ``<= 0`` outside, with the envelope gradient; ``energy="frictionless"`` uses
-  DexGraspNet's ``-|| sum_i (n_i, lam r_i x n_i) ||`` (unit normal forces) in its place;
+  DexGraspNet's ``-|| sum_i (n_i, lam r_i x n_i) ||`` (unit normal forces) in its place. With
+  ``exact_phase < 1`` the exact-Q energy uses that frictionless term in the steps before its
+  exact phase (the last ``exact_phase`` share of the steps), and ``balance`` times it beside Q
+  in the exact phase;
 - ``d_i``: signed gap between contact geom ``i`` and the surface (:mod:`jaxgws.hands.field`);
 - the last term: penetration of the spheres covering every collision geom of the hand.
 
@@ -32,7 +35,7 @@ import numpy as np
 import optax
 
 from jaxgws.grasp import Grasp
-from jaxgws.hands.field import Field, build_field, exact_query, query
+from jaxgws.hands.field import Field, build_field, exact_query, query, query_distance
 from jaxgws.hands.kinematics import (
     HandPose,
     body_spheres,
@@ -40,7 +43,6 @@ from jaxgws.hands.kinematics import (
     contact_spheres,
     forward,
     geom_frames,
-    local_frames,
 )
 from jaxgws.hands.model import Hand
 from jaxgws.solver import SolverOptions, ferrari_canny, solve_direction
@@ -57,6 +59,11 @@ class HandSynthesisOptions(NamedTuple):
       steps: optimisation steps.
       lr: Adam learning rate (wrist position in cm, quaternion, joint logits).
       exact_every: steps between exact-solver directions (1: every step).
+      exact_phase: share of the final steps whose quality term is the exact Q (``exact_q``
+        energy); the steps before it use the frictionless term, which brings the contacts into
+        a balanced configuration cheaply, and skip the exact solver (1: exact Q throughout).
+      balance: weight of the frictionless term kept beside the exact Q in the exact phase (the
+        hold test's squeeze presses every contact alike: unbalanced normals push the object).
       mu: friction coefficient of Q.
       torque_scale: lam (1/m); None: ``1 / mesh.length``.
       w_q, w_distance, w_penetration: energy weights (distances in m) at the first step.
@@ -66,9 +73,11 @@ class HandSynthesisOptions(NamedTuple):
       nodes: grid nodes per axis of the object's distance field.
     """
 
-    steps: int = 200
+    steps: int = 300
     lr: float = 0.05
-    exact_every: int = 10
+    exact_every: int = 20
+    exact_phase: float = 0.3
+    balance: float = 1.0
     mu: float = 0.5
     torque_scale: float | None = None
     w_q: float = 10.0
@@ -141,8 +150,8 @@ def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
     near = query(field, contact_spheres(hand, frames))
     gaps = (near.distance - st.contact_radius)[st.contact_index]
     pick = jnp.take_along_axis(st.contact_index, jnp.argmin(gaps, axis=1)[:, None], axis=1)[:, 0]
-    body = query(field, body_spheres(hand, frames))
-    pen = jnp.maximum(st.body_radius - body.distance, 0.0)
+    body = query_distance(field, body_spheres(hand, frames))  # penetration needs no normals
+    pen = jnp.maximum(st.body_radius - body, 0.0)
     return near.point[pick], near.normal[pick], jnp.min(gaps, axis=1), pen
 
 
@@ -158,11 +167,16 @@ def _frictionless(g: Grasp) -> jax.Array:
     return -jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
 
 
-def _energy_one(prm: _Params, u, grow, hand: Hand, field: Field, st: _Static, cfg):
+def _energy_one(prm: _Params, u, grow, exact, hand: Hand, field: Field, st: _Static, cfg):
     opts, energy = cfg
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
     g = _grasp(contacts, normals, st)
-    score = envelope_value(u, g, LINF) if energy == "exact_q" else _frictionless(g)
+    balance = _frictionless(g)
+    if energy != "exact_q" or exact is False:  # a Python bool: the other branch is not traced
+        score = balance
+    else:
+        score = envelope_value(u, g, LINF) + opts.balance * balance
+        score = score if exact is True else jnp.where(exact, score, balance)
     total = (
         -opts.w_q * score
         + grow * opts.w_distance * jnp.sum(jnp.abs(gaps))
@@ -191,25 +205,42 @@ def _directions(prm: _Params, hand: Hand, field: Field, st: _Static) -> jax.Arra
     return jax.vmap(one)(prm)
 
 
+def _first_exact(opts: HandSynthesisOptions) -> int:
+    """Index of the first step of the exact phase."""
+    return int(round(opts.steps * (1.0 - opts.exact_phase)))
+
+
 def _make_run(hand: Hand, optimizer, cfg):
     opts, energy = cfg
 
-    def batch_energy(prm, u, grow, field, st):
-        e, aux = jax.vmap(_energy_one, in_axes=(0, 0, None, None, None, None, None))(
-            prm, u, grow, hand, field, st, cfg
-        )
+    first_exact = _first_exact(opts)
+
+    def batch_energy(prm, u, grow, field, st, exact):
+        def one(p, v):
+            return _energy_one(p, v, grow, exact, hand, field, st, cfg)
+
+        e, aux = jax.vmap(one)(prm, u)
         return jnp.sum(e), aux
 
     def step(carry, index):
         prm, opt_state, u, field, st = carry
+        exact = index >= first_exact
         if energy == "exact_q":
             u = jax.lax.cond(
-                index % opts.exact_every == 0,
+                exact & ((index - first_exact) % opts.exact_every == 0),
                 lambda: _directions(prm, hand, field, st),
                 lambda: u,
             )
         grow = 1.0 + opts.ramp * index / max(opts.steps - 1, 1)
-        (_, aux), grad = jax.value_and_grad(batch_energy, has_aux=True)(prm, u, grow, field, st)
+        value_grad = jax.value_and_grad(batch_energy, has_aux=True)
+        if energy == "exact_q" and first_exact > 0:  # frictionless steps skip the envelope
+            (_, aux), grad = jax.lax.cond(
+                exact,
+                lambda: value_grad(prm, u, grow, field, st, True),
+                lambda: value_grad(prm, u, grow, field, st, False),
+            )
+        else:
+            (_, aux), grad = value_grad(prm, u, grow, field, st, energy == "exact_q")
         updates, opt_state = optimizer.update(grad, opt_state, prm)
         prm = optax.apply_updates(prm, updates)
         return (prm, opt_state, u, field, st), aux[0].mean()
@@ -275,8 +306,8 @@ def hand_axes(hand: Hand) -> tuple[np.ndarray, np.ndarray]:
     The approach axis points from the root origin to the grasp centre, except for the bundled
     Allegro hand, whose palm faces +x.
     """
-    # Jitted: MJX kinematics run eagerly dispatch op by op (seconds per call).
-    frames = jax.jit(lambda q: local_frames(hand, q))(jnp.asarray(hand.default_open))
+    # The hand's cached jitted kinematics (a fresh jit here would recompile on every call).
+    frames = forward(hand, HandPose(np.zeros(3), np.array([1.0, 0, 0, 0]), hand.default_open))
     centre = np.asarray(frames.pos)[list(hand.contact_geoms)].mean(axis=0)
     if hand.name == "allegro":
         return centre, np.array([1.0, 0.0, 0.0])
@@ -396,6 +427,8 @@ def synthesize(
     opts = HandSynthesisOptions() if options is None else options
     if opts.steps < 0 or opts.exact_every < 1:
         raise ValueError("options: steps must be >= 0 and exact_every >= 1")
+    if not 0.0 <= opts.exact_phase <= 1.0:
+        raise ValueError(f"options.exact_phase must be in [0, 1], got {opts.exact_phase}")
     wall0 = time.perf_counter()
     field = _field_cached(mesh, int(opts.nodes))
     st = _static(hand, mesh, opts)
