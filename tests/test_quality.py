@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import load_certified
+from conftest import DATA, load_certified
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -59,6 +59,24 @@ def test_matches_certified_intervals(name):
     # q is h at the returned direction, evaluated exactly.
     u = np.asarray(res.direction)
     np.testing.assert_allclose(np.linalg.norm(u, axis=-1), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["011_banana_n3_linf_ts1"])
+def test_antipodal_pool_misses_within_1e3(name):
+    """The antipodal pool's grasps that the solver once left 1-4% high (``antipodal_pool_misses``,
+    same com, mu and torque scale as the set), in one batch with the set's non-force-closure
+    grasps (a program the set's tests compile anyway): within 1e-3 of Q, proved by the certified
+    lower bound since q >= Q; the others stay exactly 0."""
+    d, m = load_certified(name), np.load(DATA / "antipodal_pool_misses.npz")
+    key = name.split("_")[1]
+    np.testing.assert_allclose(m[f"{key}_com"], d["com"], rtol=0, atol=1e-15)
+    c = np.concatenate([m[f"{key}_contacts"], d["nonfc_contacts"]])
+    n = np.concatenate([m[f"{key}_normals"], d["nonfc_normals"]])
+    q = np.asarray(quality(c, n, d["com"], **_kwargs(d)).q)
+    k, lower = len(m[f"{key}_q_lower"]), m[f"{key}_q_lower"]
+    assert np.all(m[f"{key}_q_before"] > lower * (1 + 1e-2))  # they were misses
+    assert np.all((q[:k] - lower) / lower <= 1e-3), (q[:k] - lower) / lower
+    assert np.all(q[k:] == 0.0)
 
 
 @pytest.mark.parametrize("name", SETS[:2] + SETS[4:])
@@ -292,6 +310,24 @@ def test_narrow_starts_repeat_the_best_seeds_at_the_narrow_width():
     assert start_levels(1, o).tolist() == [0.0]  # a single start stays wide
     seeds = lambda n: n * (n - 1) + n * screws_per_contact(n, o) + o.random_starts  # noqa: E731
     assert seeds(2) >= o.descent_starts and screws_per_contact(4, o) == o.screw_starts
+
+
+def test_start_spacing_skips_seeds_near_taken_ones():
+    """With ``start_spacing``, a wide start after the best ``start_best`` skips a seed near a seed
+    taken before it; skipped seeds fill up the starts, best first, where too few remain."""
+    e = np.eye(6)
+    # Ranked by value: 0, 1 (next to 0), 2, 3 (next to 2), 4.
+    y = jnp.asarray(np.stack([e[0], e[0] + 0.01 * e[1], e[2], e[2] + 0.01 * e[3], e[4]]))
+    values = jnp.asarray([1.0, 2.0, 3.0, 4.0, 5.0])
+    o = SolverOptions(descent_starts=3, narrow_starts=0, start_spacing=0.1)
+
+    def order(**changes):
+        return np.asarray(_start_order(values, o._replace(**changes), y)).tolist()
+
+    assert order() == [0, 2, 4]
+    assert order(start_best=2) == [0, 1, 2]
+    assert order(descent_starts=4) == [0, 2, 4, 1]
+    assert order(start_spacing=0.0) == [0, 1, 2]
 
 
 def test_gradient_matches_finite_differences(banana):

@@ -65,6 +65,10 @@ class DescentOptions(NamedTuple):
         stay above 1% of the value, above float32's rounding of the terms of ``h`` (about 1e-7
         of a unit normal force) on all but the smallest Q, and on CPU they cost about 0.6 of a
         float64 step. The float64 steps after them resolve the kinks.
+      coarse_rounding: the float32 steps keep the width at least this many float32 rounding
+        units times the size of the terms of ``h`` (``sum_i |c_i . u| + ||B_i u||``): on grasps
+        barely in force closure a width of 1% of the value lies below that rounding, and the
+        float32 steps descend on noise into another basin.
     """
 
     iterations: int = 40
@@ -75,6 +79,7 @@ class DescentOptions(NamedTuple):
     max_step: float = 0.5
     backtrack: float = 2.0
     coarse_steps: int = 10
+    coarse_rounding: float = 64.0
 
 
 def _smoothed_from(cu: jax.Array, bu: jax.Array, width: jax.Array, norm: Norm) -> jax.Array:
@@ -157,8 +162,10 @@ def _newton(
     scale: jax.Array,
     norm: Norm,
     options: DescentOptions,
+    rounding: float = 0.0,
 ) -> tuple[jax.Array, jax.Array]:
-    """One Newton step of the continuation at ``level``: the new unit ``y`` and level."""
+    """One Newton step of the continuation at ``level``: the new unit ``y`` and level; the width
+    stays at least ``rounding`` times the size of the terms of ``h``."""
     last = max(options.iterations - 1, 1)
     # Per-row powers of the schedule's ratios, as exponentials (XLA's pow is a scalar call).
     log_ratio = math.log(options.width_end / options.width_start) / last
@@ -173,6 +180,9 @@ def _newton(
     width = options.width_start * _exp_schedule(level * log_ratio) * exact * rho
     # A zero value means y already certifies Q = 0; keep the width positive for the algebra.
     width = jnp.maximum(width, jnp.finfo(y.dtype).tiny)
+    if rounding > 0:
+        terms = jnp.sum(jnp.abs(cu)) + jnp.sum(safe_norm(bu))
+        width = jnp.maximum(width, rounding * terms)
     # Value and gradient in y of f(y) = h_delta(s y) / ||s y||, and the curvature of the convex
     # model h_delta(s y) / ||s y|| with the norm frozen.
     h, gh, hh = _derivatives_from(cu, bu, c, B, width, norm)
@@ -201,12 +211,12 @@ def _newton(
     return jnp.where(better, trial[best], y), level
 
 
-def _run(y, level, c, B, scale, norm, options, first, count):
+def _run(y, level, c, B, scale, norm, options, first, count, rounding=0.0):
     """Newton steps ``first, ..., first + count - 1``; steps past the schedule's end change
     nothing."""
 
     def step(j: jax.Array, state):
-        new = _newton(*state, c, B, scale, norm, options)
+        new = _newton(*state, c, B, scale, norm, options, rounding)
         done = first + j >= options.iterations
         return tuple(jnp.where(done, old, x) for old, x in zip(state, new, strict=True))
 
@@ -238,7 +248,10 @@ def descend_steps(
     def run(dtype):
         def steps_in(state):
             cast = (x.astype(dtype) for x in (*state, c, B, scale))
-            return tuple(x.astype(y.dtype) for x in _run(*cast, norm, options, start, steps))
+            rounding = options.coarse_rounding * float(np.finfo(np.float32).eps)
+            rounding = rounding if dtype == jnp.float32 else 0.0
+            got = _run(*cast, norm, options, start, steps, rounding)
+            return tuple(x.astype(y.dtype) for x in got)
 
         return steps_in
 

@@ -24,6 +24,12 @@ class SolverOptions(NamedTuple):
         ``descent.width_start``: a wide first step can carry a descent out of a narrow basin
         next to a good seed, a narrow one can stall at a kink far from the minimiser.
       narrow_width: see ``narrow_starts``.
+      start_spacing: with ``start_spacing > 0``, the wide starts after the best ``start_best``
+        skip every seed within ``start_spacing`` (preconditioned unit coordinates) of a seed
+        taken before it, so that the starts cover more basins at the same count (filled up from
+        the skipped seeds, best first, where too few remain). Off by default: it merges fewer
+        starts, so the descent costs more.
+      start_best: see ``start_spacing``.
       descent: options of the smoothed Newton descent.
       merge_at: descent steps after which the solver merges starts: a start that lies within
         ``merge_distance`` (in preconditioned unit coordinates) of a better-seeded start of its
@@ -43,6 +49,8 @@ class SolverOptions(NamedTuple):
     descent_starts: int = 14
     narrow_starts: int = 2
     narrow_width: float = 0.05
+    start_spacing: float = 0.0
+    start_best: int = 1
     descent: DescentOptions = DescentOptions()
     merge_at: tuple[int, ...] = (10, 15, 20, 25)
     merge_distance: float = 1e-4

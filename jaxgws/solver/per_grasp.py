@@ -110,13 +110,36 @@ def _narrow_count(starts: int, options: SolverOptions) -> int:
     return min(max(options.narrow_starts, 0), starts - 1)
 
 
-def _start_order(values: jax.Array, options: SolverOptions) -> jax.Array:
+def _start_order(
+    values: jax.Array, options: SolverOptions, y: jax.Array | None = None
+) -> jax.Array:
     """Indices ``(S,)`` of the seeds the descents start from, by their exact ``values`` ``(k,)``:
     the best seeds, best first, then the best ``narrow_starts`` again (:func:`start_levels`); the
-    descents run in ``y = u / s`` (``unit(seeds[order] / scale)``)."""
+    descents run in ``y = u / s`` (``unit(seeds[order] / scale)``, ``y`` ``(k, 6)``).
+
+    With ``start_spacing > 0`` (and ``y``), the wide starts after the best ``start_best`` skip
+    every seed within ``start_spacing`` of a seed taken before it (in rank order), filling up
+    from the skipped ones, best first, where too few remain.
+    """
     starts = min(options.descent_starts, values.shape[0])
     narrow = _narrow_count(starts, options)
-    order = _lowest(values, starts - narrow)
+    wide = starts - narrow
+    if options.start_spacing <= 0 or y is None:
+        order = _lowest(values, wide)
+        return jnp.concatenate([order, order[:narrow]])
+    k = values.shape[0]
+    ranked = _lowest(values, k)
+    yr = y[ranked]
+    near = jnp.sum((yr[:, None, :] - yr[None, :, :]) ** 2, axis=-1) < options.start_spacing**2
+    first = min(options.start_best, wide)
+
+    def take(j, taken):  # seeds in rank order: taken unless near one taken before it
+        clash = jnp.any(near[j] & taken & (jnp.arange(k) < j))
+        return taken.at[j].set(~clash | (j < first))
+
+    taken = jax.lax.fori_loop(0, k, take, jnp.zeros(k, bool))
+    position = jnp.arange(k, dtype=values.dtype)
+    order = ranked[_lowest(jnp.where(taken, position, position + k), wide)]
     return jnp.concatenate([order, order[:narrow]])
 
 
@@ -153,7 +176,8 @@ def descend_candidates(
     c, B = contact_matrices(grasp, model)
     scale = torque_preconditioner(lever_arms(grasp))
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
-    y0 = unit(seeds[_start_order(values, options)] / scale)
+    y = unit(seeds / scale)
+    y0 = y[_start_order(values, options, y)]
     levels = jnp.asarray(start_levels(y0.shape[0], options), y0.dtype)
     y = jax.vmap(lambda y0, l0: descend(y0, c, B, scale, norm, options.descent, l0))(y0, levels)
     return pick_candidates(grasp, seeds, y, norm, model, options)

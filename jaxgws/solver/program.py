@@ -87,8 +87,9 @@ def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOp
         seeds = seed_directions(g, norm, model, options)
         c, B = contact_matrices(g, model)
         values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
-        order = _start_order(values, options)  # its first is the best seed
-        y0 = unit(seeds[order] / torque_preconditioner(lever_arms(g)))
+        y = unit(seeds / torque_preconditioner(lever_arms(g)))
+        order = _start_order(values, options, y)  # its first is the best seed
+        y0 = y[order]
         best = seeds[order[0]]
         # A best seed at rounding level certifies Q = 0: the grasp skips the descent.
         value = _above_rounding(norm.combine(matrix_values(best, c, B)), best, c, B)
