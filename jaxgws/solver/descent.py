@@ -79,7 +79,7 @@ class DescentOptions(NamedTuple):
     max_step: float = 0.5
     backtrack: float = 2.0
     coarse_steps: int = 10
-    coarse_rounding: float = 64.0
+    coarse_rounding: float = 256.0
 
 
 def _smoothed_from(cu: jax.Array, bu: jax.Array, width: jax.Array, norm: Norm) -> jax.Array:
