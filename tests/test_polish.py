@@ -72,8 +72,9 @@ def test_jacobian_matches_autodiff(name, norm, soft):
         return jnp.max(jnp.abs(closed - auto)) / jnp.max(jnp.abs(auto)), counts
 
     seen = 0
+    run = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))  # one compile for the three tolerances
     for threshold in (0.03, 0.3, 1.0):
-        error, counts = jax.vmap(lambda g, u, t=threshold: one(g, u, t))(grasp, u)
+        error, counts = run(grasp, u, threshold)
         assert float(jnp.max(error)) < 1e-13
         seen = seen + np.asarray(counts).sum(axis=0)
     # disk, hinge, inactive (and apex for L-inf) all met: the comparison covers every branch.
@@ -106,9 +107,9 @@ def test_kkt_test_accepts_minimisers_and_rejects_others(name, norm, soft):
         return kkt, solved, inside & agrees, is_kkt_point(off, c, B, states, norm)
 
     rejected = 0
+    run = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None)))  # one compile for every pair
     for threshold, shift in [(0.1, 0.0), (0.3, 0.02), (0.6, 0.0), (1.0, 0.0)]:
-        run = jax.vmap(lambda g, u, t=threshold, s=shift: one(g, u, t, s))
-        kkt, solved, valid, off = (np.asarray(x) for x in run(grasp, u))
+        kkt, solved, valid, off = (np.asarray(x) for x in run(grasp, u, threshold, shift))
         if shift == 0.0 and threshold == 0.1:
             assert kkt.mean() >= 0.75  # polished from the minimiser
         assert np.all(valid[kkt]) and not off.any()
