@@ -98,18 +98,17 @@ def test_provable_zeros():
     assert np.all(np.asarray(ferrari_canny(pts, same, np.zeros(3), mu=0.9)) == 0.0)
 
 
-def test_cube_faces_against_reference():
-    """Six contacts at the face centres of a cube: an FC grasp, compared with the CPU reference."""
-    a = 0.05
+def test_cube_faces_against_closed_form():
+    """Six contacts at the face centres of a cube, com at its centre: an FC grasp whose Q is
+    bracketed in closed form (tests/test_reference.py derives the brackets and certifies them):
+    L-inf ``4 mu b`` and L1 ``mu b sqrt(2/3)`` from above (directions that attain them, which the
+    solver must find), the certified lower bounds ``(1 - 5e-5)`` and ``(1 - 2e-5)`` times them."""
+    a, mu = 0.05, 0.3
     axes = np.concatenate([np.eye(3), -np.eye(3)])
-    contacts = a * axes
-    normals = -axes
-    for norm in ("linf", "l1"):
-        q = float(ferrari_canny(contacts, normals, np.zeros(3), mu=0.4, norm=norm))
-        lo, up = certified_q(contacts, normals, np.zeros(3), mu=0.4, norm=norm, tol=1e-9)
-        assert lo * (1 - 1e-9) <= q <= up * (1 + 1e-7)
-        # Six symmetric contacts: Q is at most the smallest single-axis torque capacity bound.
-        assert 0 < q <= 4 * 0.4 * a + 1e-12
+    b = 1.0 * a  # torque_scale x half-width
+    for norm, upper, gap in (("linf", 4 * mu * b, 5e-5), ("l1", mu * b * np.sqrt(2 / 3), 2e-5)):
+        q = float(ferrari_canny(a * axes, -axes, np.zeros(3), mu=mu, norm=norm))
+        assert upper * (1 - gap) <= q <= upper * (1 + 1e-9), (norm, q / upper)
 
 
 def test_rigid_motion_and_scaling(drill):
@@ -250,11 +249,14 @@ def test_jit_equals_eager(drill):
     c = np.concatenate([drill["contacts"][:6], drill["nonfc_contacts"][:6]])
     n = np.concatenate([drill["normals"][:6], drill["nonfc_normals"][:6]])
     eager = np.asarray(ferrari_canny(c, n, drill["com"], mu=0.3))
-    options = cpu_options()
-    q = jax.jit(lambda c: ferrari_canny(c, n, drill["com"], mu=0.3), compiler_options=options)(c)
-    value, grad = jax.jit(
-        jax.value_and_grad(lambda c: ferrari_canny(c, n, drill["com"], mu=0.3).sum()),
-        compiler_options=options,
+
+    def total(c):
+        q = ferrari_canny(c, n, drill["com"], mu=0.3)
+        return q.sum(), q
+
+    # One program for the values and the gradient (each compile of it takes seconds).
+    (value, q), grad = jax.jit(
+        jax.value_and_grad(total, has_aux=True), compiler_options=cpu_options()
     )(c)
     assert np.all(eager[:6] > 0) and np.all(eager[6:] == 0)
     np.testing.assert_allclose(np.asarray(q), eager, rtol=1e-12, atol=0)

@@ -124,21 +124,21 @@ _TWO_DEVICES = textwrap.dedent(
 
     two = sharded(exact)
     collective = r"all-gather|all-reduce|collective-permute|all-to-all"
-    # Under a caller's shard_map the solver keeps to each device's rows: no collective.
+    # Under a caller's shard_map the solver keeps to each device's rows: no collective, and
+    # each device's rows give one device's Q.
     spec = jax.ShapeDtypeStruct(c.shape, c.dtype, sharding=two.sharding)
-    hlo = jax.jit(_shard_map(exact, two.mesh)).lower(spec, spec).compile().as_text()
+    mapped = jax.jit(_shard_map(exact, two.mesh), compiler_options=cpu_options())
+    mapped = mapped.lower(spec, spec).compile()  # compiled once, inspected and run
+    hlo = mapped.as_text()
     assert not re.search(collective, hlo)
     assert "lapack" not in hlo.lower()  # what makes the concurrent CPU runs above safe
-    # A serial sharded function sees one device's rows too.
-    serial = sharded(exact, compiler_options=cpu_options())
-    assert serial.serial
-    np.testing.assert_allclose(serial(c, n)[0], both.q, rtol=1e-12, atol=0)
+    placed = [jax.device_put(x, two.sharding) for x in (c, n)]  # 16 rows: no padding
+    np.testing.assert_allclose(np.asarray(mapped(*placed)[0]), both.q, rtol=1e-12, atol=0)
 
     # Traced: under the caller's jit the same program runs under shard_map over the devices, so
     # batch-sharded inputs stay data parallel with no collective, and each device's rows give one
     # device's Q.
     traced = jax.jit(lambda c, n: quality(c, n, com, mu=0.3).q, compiler_options=cpu_options())
-    placed = [jax.device_put(x, two.sharding) for x in (c, n)]  # 16 rows: no padding
     program = traced.lower(*placed).compile()  # compiled once, inspected and run
     assert not re.search(collective, program.as_text())
     q = program(*placed)

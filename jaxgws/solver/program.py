@@ -316,27 +316,44 @@ _inlined = jax.jit(_on_devices, static_argnames=("norm", "model", "options", "de
 def _solve_traced(
     grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions, devices: tuple
 ):
-    """``(q, u, closure)`` of a flat batch under ``jit``/``grad``/``vmap``: the solver program
-    inlined into the caller's, under ``stop_gradient``, and ``h(u*)`` re-evaluated differentiably."""
-    size = grasp.mu.shape[0]
-    if size < len(devices) or jax.sharding.get_abstract_mesh().manual_axes:
-        devices = devices[:1]  # inside a caller's shard_map: the rows are this device's already
-    take, valid, held = _padding(size, len(devices))
+    """``(q, u, closure)`` of a flat batch under ``jit``/``grad``/``vmap``: the directions ``u*``
+    under ``stop_gradient``, and ``h(u*)`` re-evaluated differentiably (Danskin)."""
     solve = jax.lax.stop_gradient(grasp)
+    if not _is_traced(solve):  # an eager grad: the eager call's program, compiled once per size
+        u = jnp.asarray(_engine(norm, model, options, devices)(solve)[1])
+    else:
+        if solve.mu.shape[0] < len(devices) or jax.sharding.get_abstract_mesh().manual_axes:
+            devices = devices[:1]  # inside a caller's shard_map: the rows are this device's
+        u = _directions_inlined(solve, norm, model, options, devices)
+        if len(devices) > 1:  # the value and its gradient along the batch, not on every device
+            from jaxgws.solver.sharding import AXIS, batch_mesh
+
+            spec = jax.sharding.PartitionSpec(AXIS)
+            rows = jax.sharding.NamedSharding(batch_mesh(devices), spec)
+            grasp, u = jax.lax.with_sharding_constraint((grasp, u), rows)
+    return _finished(grasp, u, norm, model, options)
+
+
+@functools.partial(jax.jit, static_argnames=("norm", "model", "options"))
+def _finished(grasp: Grasp, u: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions):
+    """``(q, u, closure)`` at the directions ``u`` ``(k, 6)``; jitted so that an eager grad
+    compiles it as one small program (its multipliers' loops op by op compile one by one)."""
+    return jax.vmap(lambda g, u: _finish_one(g, u, norm, model, options))(grasp, u)
+
+
+def _directions_inlined(
+    solve: Grasp, norm: Norm, model: ContactModel, options: SolverOptions, devices: tuple
+) -> jax.Array:
+    """``(k, 6)`` minimising directions of a traced flat batch on ``devices``, the program
+    inlined."""
+    take, valid, held = _padding(solve.mu.shape[0], len(devices))
     if take is not None:  # a gather along the batch: under a caller's jit it moves rows
         solve = jax.tree_util.tree_map(lambda x: x[take], solve)
     # The barrier keeps the caller's operations on the inputs out of the solver's fusions and
     # the padding mask from being folded in, so that the program computes what it does eagerly.
     solve, valid = jax.lax.optimization_barrier((solve, jnp.asarray(valid)))
     u = _inlined(solve, valid, norm, model, options, devices)
-    if held is not None:
-        u = u[held]
-    if len(devices) > 1:  # the value and its gradient along the batch too, not on every device
-        from jaxgws.solver.sharding import AXIS, batch_mesh
-
-        rows = jax.sharding.NamedSharding(batch_mesh(devices), jax.sharding.PartitionSpec(AXIS))
-        grasp, u = jax.lax.with_sharding_constraint((grasp, u), rows)
-    return jax.vmap(lambda g, u: _finish_one(g, u, norm, model, options))(grasp, u)
+    return u if held is None else u[held]
 
 
 class _Engine:
