@@ -1,7 +1,5 @@
 """jaxgws.hands: MJCF loading, MJX kinematics, the object's distance field, the synthesis loop."""
 
-import functools
-
 import numpy as np
 import pytest
 
@@ -19,6 +17,8 @@ from jaxgws.hands.field import build_field, exact_query, query  # noqa: E402
 from jaxgws.hands.kinematics import forward, local_frames  # noqa: E402
 from jaxgws.hands.loop import initial_poses, rescore  # noqa: E402
 from jaxgws.hands.model import import_mujoco  # noqa: E402
+from jaxgws.solver.norms import LINF  # noqa: E402
+from jaxgws.synthesis.surrogate import envelope_value  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +144,7 @@ def test_query_distance_is_the_distance_of_query(mustard):
 def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
     # The frictionless energy keeps this test cheap (no exact solver compiled into the loop);
     # the exact-Q energy's gradient chain is checked below, the re-scored Q here is exact.
-    opts = HandSynthesisOptions(steps=30, nodes=24)
+    opts = HandSynthesisOptions(steps=30, nodes=24, starts=1)
     start = rescore(
         allegro, mustard, initial_poses(allegro, mustard, 6, 3, opts.init_depth), opts, 0.0
     )
@@ -156,6 +156,18 @@ def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
     assert np.all(
         (res.poses.joints >= allegro.joint_low) & (res.poses.joints <= allegro.joint_high)
     )
+    # Two starts per grasp: the same six hands (same program), the better of each pair kept
+    # by the frictionless residual (the energy's own term).
+    pairs = synthesize(
+        allegro, mustard, batch=3, seed=3, energy="frictionless", options=opts._replace(starts=2)
+    )
+    arms = (res.contacts - mustard.com) / mustard.length
+    wrench = np.concatenate([res.normals, np.cross(arms, res.normals)], axis=2).sum(axis=1)
+    residual = np.linalg.norm(wrench, axis=1).reshape(3, 2)
+    assert np.all(res.penetration_m <= opts.max_penetration_m)
+    kept = 2 * np.arange(3) + np.argmin(residual, axis=1)
+    np.testing.assert_allclose(pairs.q, res.q[kept], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(pairs.poses.joints, res.poses.joints[kept], rtol=1e-12)
 
 
 def test_exact_q_energy_gradient_reaches_wrist_and_joints(allegro, mustard):
@@ -168,7 +180,7 @@ def test_exact_q_energy_gradient_reaches_wrist_and_joints(allegro, mustard):
     u = u / jnp.linalg.norm(u)
 
     def energy(p):
-        return L._energy_one(p, u, 1.0, True, allegro, field, st, (opts, "exact_q"))[0]
+        return L._energy_exact(p, u, 1.0, allegro, field, st, opts)[0]
 
     both = jax.jit(jax.value_and_grad(energy))  # one program for the gradient and the values
     grad = both(prm)[1]
@@ -199,13 +211,18 @@ def test_exact_phase_starts_with_the_frictionless_energy(allegro, mustard):
     )
     u = jnp.zeros(6).at[0].set(1.0)
 
-    def energies(kind):  # one program per energy, both phases (MJX run eagerly is slow)
-        one = functools.partial(L._energy_one, hand=allegro, field=field, st=st, cfg=(opts, kind))
-        return jax.jit(jax.vmap(lambda e: one(prm, u, 2.0, e)[0]))(jnp.array([False, True]))
+    def energies(prm):  # one program for both energies (MJX run eagerly is slow)
+        exact = L._energy_exact(prm, u, 2.0, allegro, field, st, opts)
+        plain = L._energy_frictionless(prm, 2.0, allegro, field, st, opts)
+        contacts, normals, _, _ = L._contacts_of(allegro, L._pose(prm, st), field, st)
+        envelope = envelope_value(u, L._grasp(contacts, normals, st), LINF)
+        return exact[0], plain[0], exact[1][0], plain[1][0], envelope
 
-    exact, plain = np.asarray(energies("exact_q")), np.asarray(energies("frictionless"))
-    np.testing.assert_allclose([exact[0], plain[1]], plain[0], rtol=1e-12)
-    assert abs(exact[1] - exact[0]) > 1e-6 * abs(exact[0])  # Q at u takes over
+    exact, plain, s_exact, s_plain, envelope = (float(x) for x in jax.jit(energies)(prm))
+    # Same distance and penetration terms: the energies differ by w_q times the quality terms.
+    np.testing.assert_allclose(exact - plain, -opts.w_q * (s_exact - s_plain), rtol=1e-9)
+    np.testing.assert_allclose(s_exact, envelope + opts.balance * s_plain, rtol=1e-12)
+    assert abs(envelope) > 1e-6 * abs(s_plain)  # Q at u takes over
     with pytest.raises(ValueError, match="exact_phase"):
         synthesize(allegro, mustard, batch=1, options=opts._replace(exact_phase=1.5))
 
@@ -227,6 +244,8 @@ def test_bad_input(allegro, mustard, tmp_path):
         synthesize(allegro, mustard, energy="pyramid")
     with pytest.raises(ValueError, match="batch must be a positive int"):
         synthesize(allegro, mustard, batch=0)
+    with pytest.raises(ValueError, match="options.starts must be a positive int"):
+        synthesize(allegro, mustard, options=HandSynthesisOptions(starts=0))
     good = HandPose(np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), np.zeros((2, 16)))
     with pytest.raises(ValueError, match="pose.joints must have shape"):
         forward(allegro, good._replace(joints=np.zeros((2, 15))))

@@ -266,6 +266,7 @@ def test_cli_hand_writes_grasps_best_first_and_a_picture(jaw, box, tmp_path, mon
         (["--density", "-1"], "--density must be > 0"),
         (["--keep", "0"], "--keep must be >= 1"),
         (["--exact-phase", "1.5"], "--exact-phase must be in [0, 1]"),
+        (["--starts", "0"], "--starts must be >= 1"),
     ],
 )
 def test_cli_hand_errors_are_one_line(extra, message, tmp_path, capsys):
@@ -288,7 +289,7 @@ def test_cli_hand_errors_are_one_line(extra, message, tmp_path, capsys):
     assert not (tmp_path / "g.npz").exists()
 
 
-def test_cli_hand_passes_exact_phase_to_the_loop(monkeypatch):
+def test_cli_hand_passes_exact_phase_and_starts_to_the_loop(monkeypatch):
     import argparse
 
     from jaxgws import hands
@@ -298,19 +299,20 @@ def test_cli_hand_passes_exact_phase_to_the_loop(monkeypatch):
     monkeypatch.setattr(hands, "synthesize", lambda *a, options, **k: seen.setdefault("o", options))
     args = argparse.Namespace(
         steps=40, mu=0.5, torque_scale=None, lr=None, exact_phase=0.6, method="exact_q",
-        batch=2, seed=0,
+        batch=2, seed=0, starts=2,
     )  # fmt: skip
     hand_cli._synthesize(args, None, None)
-    assert seen["o"].exact_phase == 0.6 and seen["o"].steps == 40
+    assert seen["o"].exact_phase == 0.6 and seen["o"].steps == 40 and seen["o"].starts == 2
     seen.clear()
-    hand_cli._synthesize(_without_phase(args), None, None)
+    hand_cli._synthesize(_without(args, "exact_phase", "starts"), None, None)
     assert seen["o"].exact_phase == hands.HandSynthesisOptions().exact_phase
+    assert seen["o"].starts == hands.HandSynthesisOptions().starts
 
 
-def _without_phase(args):
+def _without(args, *names):
     import argparse
 
-    return argparse.Namespace(**{**vars(args), "exact_phase": None})
+    return argparse.Namespace(**{**vars(args), **dict.fromkeys(names)})
 
 
 def test_cli_contact_names_need_a_hand(tmp_path, capsys):

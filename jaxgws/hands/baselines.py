@@ -12,17 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from jaxgws.hands.kinematics import HandPose
-from jaxgws.hands.loop import HandSynthesisOptions, HandSynthesisResult, synthesize
+from jaxgws.hands.loop import HandSynthesisOptions, HandSynthesisResult, synthesize, take
 from jaxgws.hands.model import Hand
-
-
-def _take(res: HandSynthesisResult, order: np.ndarray) -> HandSynthesisResult:
-    poses = HandPose(*(np.asarray(x)[order] for x in res.poses))
-    fields = {
-        k: np.asarray(getattr(res, k))[order] for k in res._fields if k not in ("poses", "wall_s")
-    }
-    return res._replace(poses=poses, **fields)
 
 
 def sample_poses(
@@ -33,11 +24,20 @@ def sample_poses(
     options: HandSynthesisOptions | None = None,
     max_penetration_m: float = 0.002,
 ) -> HandSynthesisResult:
-    """``count`` random poses of ``hand`` on ``mesh``, fingers closed, feasible ones first by Q."""
+    """``count`` random poses of ``hand`` on ``mesh``, fingers closed, feasible ones first by Q.
+
+    As many candidates per returned pose as the loop's ``options.starts``: ``count`` of
+    ``count * starts`` random poses are kept, the best by Q.
+    """
     opts = HandSynthesisOptions(steps=60) if options is None else options
     res = synthesize(
-        hand, mesh, batch=count, energy="frictionless", seed=seed, options=opts._replace(w_q=0.0)
+        hand,
+        mesh,
+        batch=count * int(opts.starts),
+        energy="frictionless",
+        seed=seed,
+        options=opts._replace(w_q=0.0, starts=1),
     )
     feasible = res.penetration_m <= max_penetration_m
     key = np.where(feasible, res.q, -1.0 - res.penetration_m)
-    return _take(res, np.argsort(-key, kind="stable"))
+    return take(res, np.argsort(-key, kind="stable")[:count])

@@ -44,6 +44,14 @@ def configure_hand(p: argparse.ArgumentParser) -> None:
         help="allegro, parallel-jaw or an MJCF .xml (then name --contacts geoms)",
     )
     g.add_argument("--method", choices=METHODS, default="exact_q", help="default exact_q")
+    g.add_argument(
+        "--starts",
+        type=int,
+        default=None,
+        metavar="K",
+        help="starting poses optimised per written grasp, the best kept (default "
+        "HandSynthesisOptions.starts)",
+    )
     g.add_argument("--no-hold", action="store_true", help="skip the MuJoCo hold test")
     g.add_argument(
         "--density", type=float, default=1000.0, help="object density for the hold test (kg/m^3)"
@@ -88,6 +96,8 @@ def _check(args: argparse.Namespace) -> None:
             raise CliError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.keep is not None and args.keep < 1:
         raise CliError(f"--keep must be >= 1, got {args.keep}")
+    if args.starts is not None and args.starts < 1:
+        raise CliError(f"--starts must be >= 1, got {args.starts}")
     args.mu = DEFAULT_MU if args.mu is None else args.mu
     check_number("--mu", args.mu, above=0.0)
     check_number("--density", args.density, above=0.0)
@@ -128,6 +138,8 @@ def _synthesize(args: argparse.Namespace, hand, mesh):
         fields["lr"] = args.lr
     if args.exact_phase is not None:  # the exact-Q energy's share of steps with the exact Q
         fields["exact_phase"] = args.exact_phase
+    if args.starts is not None:
+        fields["starts"] = args.starts
     options = HandSynthesisOptions()._replace(**fields)
     if args.method == "sampled":
         return sample_poses(hand, mesh, args.batch, args.seed, options=options)

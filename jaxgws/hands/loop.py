@@ -71,6 +71,11 @@ class HandSynthesisOptions(NamedTuple):
         the last step (contacts first find a good grasp, then settle onto the surface).
       init_depth: how deep (m) the grasp centre starts inside the object's extreme point.
       nodes: grid nodes per axis of the object's distance field.
+      starts: starting poses optimised per returned grasp; the one whose re-scored pose is
+        best by the energy's own quality term (Q for ``exact_q``, the frictionless residual
+        for ``frictionless``; poses penetrating more than ``max_penetration_m`` last) is kept.
+        The loop's cost per returned grasp grows about ``starts``-fold.
+      max_penetration_m: deepest penetration (m) of a candidate ranked by its quality.
     """
 
     steps: int = 300
@@ -86,6 +91,8 @@ class HandSynthesisOptions(NamedTuple):
     ramp: float = 9.0
     init_depth: float = 0.02
     nodes: int = 56
+    starts: int = 4
+    max_penetration_m: float = 0.002
 
 
 class HandSynthesisResult(NamedTuple):
@@ -167,22 +174,28 @@ def _frictionless(g: Grasp) -> jax.Array:
     return -jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
 
 
-def _energy_one(prm: _Params, u, grow, exact, hand: Hand, field: Field, st: _Static, cfg):
-    opts, energy = cfg
-    contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
-    g = _grasp(contacts, normals, st)
-    balance = _frictionless(g)
-    if energy != "exact_q" or exact is False:  # a Python bool: the other branch is not traced
-        score = balance
-    else:
-        score = envelope_value(u, g, LINF) + opts.balance * balance
-        score = score if exact is True else jnp.where(exact, score, balance)
+def _penalised(score, gaps, pen, grow, opts: HandSynthesisOptions):
+    """``-w_q score`` plus the growing distance and penetration terms; aux (score, deepest pen)."""
     total = (
         -opts.w_q * score
         + grow * opts.w_distance * jnp.sum(jnp.abs(gaps))
         + grow * opts.w_penetration * jnp.sum(pen)
     )
     return total, (score, jnp.max(pen))
+
+
+def _energy_frictionless(prm: _Params, grow, hand: Hand, field: Field, st: _Static, opts):
+    """One hand's energy with the frictionless quality term (no exact solver traced)."""
+    contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
+    return _penalised(_frictionless(_grasp(contacts, normals, st)), gaps, pen, grow, opts)
+
+
+def _energy_exact(prm: _Params, u, grow, hand: Hand, field: Field, st: _Static, opts):
+    """One hand's energy with the exact Q's envelope at direction ``u`` plus ``balance`` F."""
+    contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
+    g = _grasp(contacts, normals, st)
+    score = envelope_value(u, g, LINF) + opts.balance * _frictionless(g)
+    return _penalised(score, gaps, pen, grow, opts)
 
 
 # In-loop exact solver: fewer seeds and descents than the scoring defaults.
@@ -215,12 +228,12 @@ def _make_run(hand: Hand, optimizer, cfg):
 
     first_exact = _first_exact(opts)
 
-    def batch_energy(prm, u, grow, field, st, exact):
-        def one(p, v):
-            return _energy_one(p, v, grow, exact, hand, field, st, cfg)
-
-        e, aux = jax.vmap(one)(prm, u)
-        return jnp.sum(e), aux
+    def batch_energy(prm, u, grow, field, st, exact: bool):
+        if exact:
+            e, aux = jax.vmap(lambda p, v: _energy_exact(p, v, grow, hand, field, st, opts))(prm, u)
+        else:
+            e, aux = jax.vmap(lambda p: _energy_frictionless(p, grow, hand, field, st, opts))(prm)
+        return jnp.sum(e), (e, aux)
 
     def step(carry, index):
         prm, opt_state, u, field, st = carry
@@ -234,16 +247,16 @@ def _make_run(hand: Hand, optimizer, cfg):
         grow = 1.0 + opts.ramp * index / max(opts.steps - 1, 1)
         value_grad = jax.value_and_grad(batch_energy, has_aux=True)
         if energy == "exact_q" and first_exact > 0:  # frictionless steps skip the envelope
-            (_, aux), grad = jax.lax.cond(
+            (_, (e, aux)), grad = jax.lax.cond(
                 exact,
                 lambda: value_grad(prm, u, grow, field, st, True),
                 lambda: value_grad(prm, u, grow, field, st, False),
             )
         else:
-            (_, aux), grad = value_grad(prm, u, grow, field, st, energy == "exact_q")
+            (_, (e, aux)), grad = value_grad(prm, u, grow, field, st, energy == "exact_q")
         updates, opt_state = optimizer.update(grad, opt_state, prm)
         prm = optax.apply_updates(prm, updates)
-        return (prm, opt_state, u, field, st), aux[0].mean()
+        return (prm, opt_state, u, field, st), e  # each hand's energy per step
 
     @jax.jit
     def run(prm, field, st):
@@ -406,6 +419,39 @@ def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, 
     )
 
 
+def take(res: HandSynthesisResult, index: np.ndarray) -> HandSynthesisResult:
+    """The grasps ``index`` of ``res`` (its wall time kept)."""
+    poses = HandPose(*(np.asarray(x)[index] for x in res.poses))
+    fields = {
+        k: np.asarray(getattr(res, k))[index] for k in res._fields if k not in ("poses", "wall_s")
+    }
+    return res._replace(poses=poses, **fields)
+
+
+def frictionless_residual(contacts, normals, com, torque_scale: float) -> np.ndarray:
+    """``|| sum_i (n_i, lam r_i x n_i) ||`` per grasp of ``(B, n, 3)`` contacts and normals."""
+    normals = np.asarray(normals)
+    arms = torque_scale * (np.asarray(contacts) - np.asarray(com))
+    return np.linalg.norm(np.concatenate([normals, np.cross(arms, normals)], -1).sum(1), axis=1)
+
+
+def rank_key(res: HandSynthesisResult, mesh: Any, energy: str, opts: HandSynthesisOptions):
+    """Higher is better: the energy's own quality term, poses past the penetration limit last."""
+    if energy == "exact_q":
+        quality = np.asarray(res.q)
+    else:
+        lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
+        quality = -frictionless_residual(res.contacts, res.normals, mesh.com, lam)
+    pen = np.asarray(res.penetration_m)
+    return np.where(pen <= opts.max_penetration_m, quality, -1e6 - pen)
+
+
+def best_of_starts(res: HandSynthesisResult, key: np.ndarray, starts: int) -> np.ndarray:
+    """Index of the best of each run of ``starts`` consecutive candidates by ``key``."""
+    groups = np.asarray(key).reshape(-1, starts)
+    return np.arange(len(groups)) * starts + np.argmax(groups, axis=1)
+
+
 def synthesize(
     hand: Hand,
     mesh: Any,
@@ -416,6 +462,9 @@ def synthesize(
     options: HandSynthesisOptions | None = None,
 ) -> HandSynthesisResult:
     """Optimise ``batch`` grasps of ``hand`` on ``mesh`` (a :class:`jaxgws.ObjectMesh`).
+
+    ``batch * options.starts`` hands are optimised in one batch and the best of each
+    ``options.starts`` is returned (see :class:`HandSynthesisOptions`).
 
     Raises:
       ValueError: unknown ``energy``, ``batch < 1``, bad options.
@@ -429,10 +478,17 @@ def synthesize(
         raise ValueError("options: steps must be >= 0 and exact_every >= 1")
     if not 0.0 <= opts.exact_phase <= 1.0:
         raise ValueError(f"options.exact_phase must be in [0, 1], got {opts.exact_phase}")
+    if not isinstance(opts.starts, int | np.integer) or opts.starts < 1:
+        raise ValueError(f"options.starts must be a positive int, got {opts.starts!r}")
     wall0 = time.perf_counter()
     field = _field_cached(mesh, int(opts.nodes))
     st = _static(hand, mesh, opts)
-    prm = _params(initial_poses(hand, mesh, batch, seed, opts.init_depth), hand)
-    run = _run_for(hand, opts, energy)
+    count = batch * int(opts.starts)
+    prm = _params(initial_poses(hand, mesh, count, seed, opts.init_depth), hand)
+    # The planner's fields do not change the program: one compilation for any of them.
+    run = _run_for(hand, opts._replace(starts=1, max_penetration_m=0.0), energy)
     prm, _ = run(prm, field, st)
-    return rescore(hand, mesh, _pose(prm, st), opts, wall0)
+    res = rescore(hand, mesh, _pose(prm, st), opts, wall0)
+    if opts.starts > 1:
+        res = take(res, best_of_starts(res, rank_key(res, mesh, energy, opts), int(opts.starts)))
+    return res._replace(wall_s=time.perf_counter() - wall0)
