@@ -7,7 +7,9 @@ For each hand (Allegro, parallel jaw) and YCB object, in one run on one machine:
   (``|| G c ||``, unit normal forces) in place of Q;
 - ``sampled``: :func:`jaxgws.hands.sample_poses`, random feasible poses ranked by Q.
 
-Each method gets ``batch`` grasps. Per method: wall time per grasp (the loop's own ``wall_s``)
+Each method returns ``batch`` grasps, each the best of ``starts`` candidates (the loop's option;
+``sampled`` ranks as many random poses by Q). Per method: wall time per returned grasp (the
+loop's own ``wall_s``, all candidates included)
 and CPU seconds per grasp (``time.process_time`` of the call: independent of other jobs); with
 ``--warm`` a first call of the same shape compiles, into XLA's disk cache, and the second is
 timed. Then the share of force-closure grasps, median and best exact Q (L-inf, mu 0.5, lam = 1 / object size: the loop's defaults), the
@@ -44,15 +46,19 @@ RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
 def _call(hand, mesh, method: str, batch: int, seed: int, options):
-    if method == "sampled":
-        return sample_poses(hand, mesh, batch, seed)
+    if method == "sampled":  # its own 60 steps, as many candidates per grasp as the loop
+        return sample_poses(
+            hand, mesh, batch, seed, HandSynthesisOptions(steps=60, starts=options.starts)
+        )
     return synthesize(hand, mesh, batch=batch, energy=method, seed=seed, options=options)
 
 
 def run_method(hand, mesh, method: str, args: argparse.Namespace) -> dict:
-    options = (
-        HandSynthesisOptions() if args.steps is None else HandSynthesisOptions(steps=args.steps)
-    )
+    options = HandSynthesisOptions()
+    if args.steps is not None:
+        options = options._replace(steps=args.steps)
+    if args.starts is not None:
+        options = options._replace(starts=args.starts)
     first, first_cpu = time.perf_counter(), time.process_time()
     res = _call(hand, mesh, method, args.batch, args.seed, options)
     first, first_cpu = time.perf_counter() - first, time.process_time() - first_cpu
@@ -74,6 +80,7 @@ def run_method(hand, mesh, method: str, args: argparse.Namespace) -> dict:
         "max_penetration_mm": float(pen_mm.max()),
         "s_per_grasp": float(res.wall_s / args.batch),
         "batch": args.batch,
+        "starts": options.starts,  # candidates optimised per returned grasp (s_per_grasp: all)
         "timed_after_compile": bool(args.warm),
         "first_call_s": first,
         "first_call_cpu_s": first_cpu,
@@ -107,6 +114,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--steps", type=int, default=None, help="loop steps (default: the loop's)")
+    p.add_argument("--starts", type=int, default=None, help="starts per grasp (default: loop's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--warm", action="store_true", help="time a second, compiled call")
     p.add_argument("--hands", nargs="+", default=list(HANDS))
@@ -136,7 +144,8 @@ def main() -> None:
 def write(results: dict, args: argparse.Namespace) -> None:
     atomic_write(args.out, lambda fh: fh.write(json.dumps(results, indent=1).encode()))
     meta = (
-        f"batch {args.batch}, steps {args.steps or 'default'}, seed {args.seed}, "
+        f"batch {args.batch}, steps {args.steps or 'default'}, "
+        f"starts {args.starts or HandSynthesisOptions().starts} per grasp, seed {args.seed}, "
         f"{'timed after compile' if args.warm else 'compile included'}; "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores. {args.note}"
     )

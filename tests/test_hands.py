@@ -253,3 +253,45 @@ def test_bad_input(allegro, mustard, tmp_path):
         forward(allegro, good._replace(wrist_pos=np.zeros((3, 3))))
     with pytest.raises(ValueError, match="nonzero quaternions"):
         forward(allegro, good._replace(wrist_quat=np.zeros((2, 4))))
+
+
+def test_patch_centres_average_a_pad_and_keep_a_single_sphere():
+    width = 0.002
+    points = np.array([[[[0.0, 0, 0], [0.02, 0, 0], [0.9, 0.9, 0.9]]]])  # (1, n=1, k=3, 3)
+    normals = np.array([[[[0.0, 0, 1], [0.0, 1, 0], [1.0, 0, 0]]]])
+    gaps = np.array([[[0.001, 0.001 + width * np.log(2.0), -1.0]]])  # the third row pads
+    valid = np.array([[True, True, False]])
+    point, normal = (np.asarray(x) for x in L.patch_centres(points, normals, gaps, valid, width))
+    np.testing.assert_allclose(point, [[[0.02 / 3, 0, 0]]], rtol=1e-12, atol=1e-15)  # 2/3, 1/3
+    np.testing.assert_allclose(normal, [[[0, 1 / np.sqrt(5), 2 / np.sqrt(5)]]], rtol=1e-12)
+    # A vanishing width keeps the nearest sphere; one sphere per geom is its nearest point.
+    point, normal = L.patch_centres(points, normals, gaps, valid, 0.0)
+    np.testing.assert_allclose(np.asarray(point), points[:, :, 0], atol=1e-15)
+    one = L.patch_centres(points[:, :, :1], normals[:, :, :1], gaps[:, :, :1], valid[:, :1], width)
+    np.testing.assert_allclose(np.asarray(one[0]), points[:, :, 0], atol=1e-15)
+    np.testing.assert_allclose(np.asarray(one[1]), normals[:, :, 0], atol=1e-15)
+
+
+def test_rank_key_force_closure_first_then_balance_penetration_last(mustard):
+    opts = HandSynthesisOptions()
+    com, lam = np.asarray(mustard.com), 1.0 / mustard.length
+    opposed = np.array([[1.0, 0, 0], [-1.0, 0, 0]])  # balanced: residual 0
+    normals = np.stack([opposed, opposed, [[1.0, 0, 0], [0, 1.0, 0]], opposed])
+    contacts = np.tile(com + np.array([[-0.03, 0, 0], [0.03, 0, 0]]), (4, 1, 1))
+    res = L.HandSynthesisResult(
+        poses=None,
+        contacts=contacts,
+        normals=normals,
+        q=np.array([0.0, 0.1, 0.0, 0.3]),
+        force_closure=None,
+        penetration_m=np.array([0.0, 0.0, 0.0, 0.003]),  # the best Q penetrates 3 mm
+        distance_m=None,
+        wall_s=0.0,
+    )
+    exact = L.rank_key(res, mustard, "exact_q", opts)
+    plain = L.rank_key(res, mustard, "frictionless", opts)
+    assert list(np.argsort(-exact)) == [1, 0, 2, 3]  # FC by Q, then balanced, unbalanced, pen
+    np.testing.assert_allclose(plain[:3], [0.0, 0.0, -np.sqrt(2 + (lam * 0.03) ** 2)], rtol=1e-12)
+    assert plain[3] < -1e5 and exact[3] < -1e5
+    assert L.best_of_starts(res, exact, 2).tolist() == [1, 2]
+    assert L.best_of_starts(res, exact, 4).tolist() == [1]

@@ -72,10 +72,14 @@ class HandSynthesisOptions(NamedTuple):
       init_depth: how deep (m) the grasp centre starts inside the object's extreme point.
       nodes: grid nodes per axis of the object's distance field.
       starts: starting poses optimised per returned grasp; the one whose re-scored pose is
-        best by the energy's own quality term (Q for ``exact_q``, the frictionless residual
-        for ``frictionless``; poses penetrating more than ``max_penetration_m`` last) is kept.
-        The loop's cost per returned grasp grows about ``starts``-fold.
+        best by the energy's own quality term is kept (:func:`rank_key`: Q, then the
+        frictionless residual, for ``exact_q``; the residual for ``frictionless``; poses
+        penetrating more than ``max_penetration_m`` last). The loop's cost per returned grasp
+        grows about ``starts``-fold.
       max_penetration_m: deepest penetration (m) of a candidate ranked by its quality.
+      patch_width: a contact geom covered by several spheres (a pad) contacts at the centre of
+        its patch: its spheres' nearest points and normals averaged with weights
+        ``exp(-(gap - smallest gap) / patch_width)`` (m), in the loop and the re-scoring.
     """
 
     steps: int = 300
@@ -93,6 +97,7 @@ class HandSynthesisOptions(NamedTuple):
     nodes: int = 56
     starts: int = 4
     max_penetration_m: float = 0.002
+    patch_width: float = 0.002
 
 
 class HandSynthesisResult(NamedTuple):
@@ -125,6 +130,8 @@ class _Static(NamedTuple):
     low: jax.Array
     high: jax.Array
     contact_index: jax.Array  # (n, k) rows of contact spheres per contact geom (repeats pad)
+    contact_valid: jax.Array  # (n, k) False on the padding repeats
+    patch_width: jax.Array
     contact_radius: jax.Array  # (Sc,)
     body_radius: jax.Array  # (Sb,)
     com: jax.Array
@@ -144,11 +151,38 @@ def _pose(prm: _Params, st: _Static) -> HandPose:
     return HandPose(0.01 * prm.pos_cm, prm.quat, joints)
 
 
-def _contact_index(hand: Hand) -> np.ndarray:
+def _contact_rows(hand: Hand) -> list[np.ndarray]:
     owner = np.asarray(hand.contact_spheres.geom)
-    rows = [np.flatnonzero(owner == i) for i in range(len(hand.contact_geoms))]
+    return [np.flatnonzero(owner == i) for i in range(len(hand.contact_geoms))]
+
+
+def _contact_index(hand: Hand) -> np.ndarray:
+    rows = _contact_rows(hand)
     width = max(len(r) for r in rows)
     return np.stack([np.concatenate([r, np.full(width - len(r), r[-1])]) for r in rows])
+
+
+def _contact_valid(hand: Hand) -> np.ndarray:
+    rows = _contact_rows(hand)
+    width = max(len(r) for r in rows)
+    return np.arange(width)[None, :] < np.array([len(r) for r in rows])[:, None]
+
+
+def patch_centres(points, normals, gaps, valid, width):
+    """Point and unit normal of each contact geom from its covering spheres' nearest points.
+
+    ``points``, ``normals`` ``(..., n, k, 3)``, ``gaps`` ``(..., n, k)``, ``valid`` ``(n, k)``:
+    weights ``exp(-(gap - smallest gap) / width)`` over the valid spheres, so a pad lying on a
+    face contacts at the middle of the patch it touches, not at whichever sphere is nearest.
+    """
+    gaps = jnp.where(valid, gaps, jnp.inf)
+    excess = gaps - jnp.min(gaps, axis=-1, keepdims=True)
+    w = jnp.where(valid, jnp.exp(-jnp.where(valid, excess, 0.0) / jnp.maximum(width, 1e-12)), 0.0)
+    w = w / jnp.sum(w, axis=-1, keepdims=True)
+    point = jnp.sum(w[..., None] * points, axis=-2)
+    normal = jnp.sum(w[..., None] * normals, axis=-2)
+    nsq = jnp.sum(normal * normal, axis=-1, keepdims=True)
+    return point, normal / jnp.sqrt(jnp.where(nsq > 0, nsq, 1.0))
 
 
 def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
@@ -156,10 +190,16 @@ def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
     frames = geom_frames(hand, pose)
     near = query(field, contact_spheres(hand, frames))
     gaps = (near.distance - st.contact_radius)[st.contact_index]
-    pick = jnp.take_along_axis(st.contact_index, jnp.argmin(gaps, axis=1)[:, None], axis=1)[:, 0]
+    point, normal = patch_centres(
+        near.point[st.contact_index],
+        near.normal[st.contact_index],
+        gaps,
+        st.contact_valid,
+        st.patch_width,
+    )
     body = query_distance(field, body_spheres(hand, frames))  # penetration needs no normals
     pen = jnp.maximum(st.body_radius - body, 0.0)
-    return near.point[pick], near.normal[pick], jnp.min(gaps, axis=1), pen
+    return point, normal, jnp.min(gaps, axis=1), pen
 
 
 def _grasp(contacts: jax.Array, normals: jax.Array, st: _Static) -> Grasp:
@@ -354,6 +394,8 @@ def _static(hand: Hand, mesh: Any, opts: HandSynthesisOptions) -> _Static:
         jnp.asarray(hand.joint_low, dtype),
         jnp.asarray(hand.joint_high, dtype),
         jnp.asarray(_contact_index(hand)),
+        jnp.asarray(_contact_valid(hand)),
+        jnp.asarray(opts.patch_width, dtype),
         jnp.asarray(hand.contact_spheres.radius, dtype),
         jnp.asarray(hand.body_spheres.radius, dtype),
         jnp.asarray(mesh.com, dtype),
@@ -388,9 +430,13 @@ def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, 
     near = exact_query(mesh, cs)
     gaps = near.distance - hand.contact_spheres.radius
     index = _contact_index(hand)
-    pick = index[np.arange(len(index)), np.argmin(gaps[:, index], axis=2)]
-    rows = np.arange(len(cs))[:, None]
-    contacts, normals = near.point[rows, pick], near.normal[rows, pick]
+    valid = _contact_valid(hand)
+    contacts, normals = (
+        np.asarray(x)
+        for x in patch_centres(
+            near.point[:, index], near.normal[:, index], gaps[:, index], valid, opts.patch_width
+        )
+    )
     body = exact_query(mesh, bs)
     pen = np.maximum(hand.body_spheres.radius - body.distance, 0.0).max(axis=1)
     lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
@@ -414,7 +460,7 @@ def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, 
         q,
         q > 0,
         pen,
-        gaps[rows, pick].max(axis=1),
+        np.where(valid, gaps[:, index], np.inf).min(axis=2).max(axis=1),
         time.perf_counter() - wall0,
     )
 
@@ -436,12 +482,15 @@ def frictionless_residual(contacts, normals, com, torque_scale: float) -> np.nda
 
 
 def rank_key(res: HandSynthesisResult, mesh: Any, energy: str, opts: HandSynthesisOptions):
-    """Higher is better: the energy's own quality term, poses past the penetration limit last."""
-    if energy == "exact_q":
-        quality = np.asarray(res.q)
-    else:
-        lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
-        quality = -frictionless_residual(res.contacts, res.normals, mesh.com, lam)
+    """Higher is better: the energy's own quality term, poses past the penetration limit last.
+
+    ``exact_q``: force-closure grasps by Q, then the others by the frictionless residual (the
+    balance term of that energy; Q is 0 on all of them). ``frictionless``: by the residual.
+    """
+    lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
+    residual = frictionless_residual(res.contacts, res.normals, mesh.com, lam)
+    q = np.asarray(res.q)
+    quality = np.where(q > 0, q, -residual) if energy == "exact_q" else -residual
     pen = np.asarray(res.penetration_m)
     return np.where(pen <= opts.max_penetration_m, quality, -1e6 - pen)
 
@@ -486,7 +535,7 @@ def synthesize(
     count = batch * int(opts.starts)
     prm = _params(initial_poses(hand, mesh, count, seed, opts.init_depth), hand)
     # The planner's fields do not change the program: one compilation for any of them.
-    run = _run_for(hand, opts._replace(starts=1, max_penetration_m=0.0), energy)
+    run = _run_for(hand, opts._replace(starts=1, max_penetration_m=0.0, patch_width=0.0), energy)
     prm, _ = run(prm, field, st)
     res = rescore(hand, mesh, _pose(prm, st), opts, wall0)
     if opts.starts > 1:
