@@ -1,8 +1,8 @@
 """Hand-level grasp synthesis: optax over wrist poses and joints, exact Q in the energy.
 
-Each of ``batch`` hands starts open, from a random direction around the object, its grasp centre
-(the mean of its contact geoms) just inside the object's extreme point along that direction and
-its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
+Each of ``batch * starts`` hands starts open, from a random direction around the object, its
+grasp centre (the mean of its contact geoms) just inside the object's extreme point along that
+direction and its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
 
     E = -w_q S + w_d sum_i |d_i| + w_p sum_s max(0, r_s - phi(c_s))
 
@@ -20,7 +20,8 @@ its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
 Joints are ``low + (high - low) * sigmoid(theta)`` (always within their ranges), the wrist
 rotation a free quaternion normalised in the kinematics. Gradients flow from ``S`` through the
 contacts and MJX kinematics to the wrist pose and the joints. At the end every hand is re-scored
-exactly: nearest points by exact point-triangle queries, Q by :func:`jaxgws.ferrari_canny`.
+exactly: nearest points by exact point-triangle queries, Q by :func:`jaxgws.ferrari_canny`,
+and the best of each ``starts`` consecutive hands by :func:`rank_key` is returned.
 """
 
 from __future__ import annotations
