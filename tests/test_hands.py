@@ -246,6 +246,8 @@ def test_bad_input(allegro, mustard, tmp_path):
         synthesize(allegro, mustard, batch=0)
     with pytest.raises(ValueError, match="options.starts must be a positive int"):
         synthesize(allegro, mustard, options=HandSynthesisOptions(starts=0))
+    with pytest.raises(ValueError, match="options.patch_width must be >= 0"):
+        synthesize(allegro, mustard, options=HandSynthesisOptions(patch_width=-1.0))
     good = HandPose(np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), np.zeros((2, 16)))
     with pytest.raises(ValueError, match="pose.joints must have shape"):
         forward(allegro, good._replace(joints=np.zeros((2, 15))))
@@ -293,5 +295,5 @@ def test_rank_key_force_closure_first_then_balance_penetration_last(mustard):
     assert list(np.argsort(-exact)) == [1, 0, 2, 3]  # FC by Q, then balanced, unbalanced, pen
     np.testing.assert_allclose(plain[:3], [0.0, 0.0, -np.sqrt(2 + (lam * 0.03) ** 2)], rtol=1e-12)
     assert plain[3] < -1e5 and exact[3] < -1e5
-    assert L.best_of_starts(res, exact, 2).tolist() == [1, 2]
-    assert L.best_of_starts(res, exact, 4).tolist() == [1]
+    assert L.best_of_starts(exact, 2).tolist() == [1, 2]
+    assert L.best_of_starts(exact, 4).tolist() == [1]

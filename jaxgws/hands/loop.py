@@ -132,7 +132,7 @@ class _Static(NamedTuple):
     high: jax.Array
     contact_index: jax.Array  # (n, k) rows of contact spheres per contact geom (repeats pad)
     contact_valid: jax.Array  # (n, k) False on the padding repeats
-    patch_width: jax.Array
+    patch_width: jax.Array  # (), m
     contact_radius: jax.Array  # (Sc,)
     body_radius: jax.Array  # (Sb,)
     com: jax.Array
@@ -496,7 +496,7 @@ def rank_key(res: HandSynthesisResult, mesh: Any, energy: str, opts: HandSynthes
     return np.where(pen <= opts.max_penetration_m, quality, -1e6 - pen)
 
 
-def best_of_starts(res: HandSynthesisResult, key: np.ndarray, starts: int) -> np.ndarray:
+def best_of_starts(key: np.ndarray, starts: int) -> np.ndarray:
     """Index of the best of each run of ``starts`` consecutive candidates by ``key``."""
     groups = np.asarray(key).reshape(-1, starts)
     return np.arange(len(groups)) * starts + np.argmax(groups, axis=1)
@@ -530,6 +530,9 @@ def synthesize(
         raise ValueError(f"options.exact_phase must be in [0, 1], got {opts.exact_phase}")
     if not isinstance(opts.starts, int | np.integer) or opts.starts < 1:
         raise ValueError(f"options.starts must be a positive int, got {opts.starts!r}")
+    for name in ("max_penetration_m", "patch_width"):
+        if not getattr(opts, name) >= 0.0:
+            raise ValueError(f"options.{name} must be >= 0, got {getattr(opts, name)}")
     wall0 = time.perf_counter()
     field = _field_cached(mesh, int(opts.nodes))
     st = _static(hand, mesh, opts)
@@ -540,5 +543,5 @@ def synthesize(
     prm, _ = run(prm, field, st)
     res = rescore(hand, mesh, _pose(prm, st), opts, wall0)
     if opts.starts > 1:
-        res = take(res, best_of_starts(res, rank_key(res, mesh, energy, opts), int(opts.starts)))
+        res = take(res, best_of_starts(rank_key(res, mesh, energy, opts), int(opts.starts)))
     return res._replace(wall_s=time.perf_counter() - wall0)
