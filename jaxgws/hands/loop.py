@@ -1,8 +1,8 @@
 """Hand-level grasp synthesis: optax over wrist poses and joints, exact Q in the energy.
 
-Each of ``batch`` hands starts open, from a random direction around the object, its grasp centre
-(the mean of its contact geoms) just inside the object's extreme point along that direction and
-its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
+Each of ``batch * starts`` hands starts open, from a random direction around the object, its
+grasp centre (the mean of its contact geoms) just inside the object's extreme point along that
+direction and its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
 
     E = -w_q S + w_d sum_i |d_i| + w_p sum_s max(0, r_s - phi(c_s))
 
@@ -20,7 +20,8 @@ its approach axis pointing in. One jitted ``lax.scan`` then minimises, per hand,
 Joints are ``low + (high - low) * sigmoid(theta)`` (always within their ranges), the wrist
 rotation a free quaternion normalised in the kinematics. Gradients flow from ``S`` through the
 contacts and MJX kinematics to the wrist pose and the joints. At the end every hand is re-scored
-exactly: nearest points by exact point-triangle queries, Q by :func:`jaxgws.ferrari_canny`.
+exactly: nearest points by exact point-triangle queries, Q by :func:`jaxgws.ferrari_canny`,
+and the best of each ``starts`` consecutive hands by :func:`rank_key` is returned.
 """
 
 from __future__ import annotations
@@ -71,6 +72,15 @@ class HandSynthesisOptions(NamedTuple):
         the last step (contacts first find a good grasp, then settle onto the surface).
       init_depth: how deep (m) the grasp centre starts inside the object's extreme point.
       nodes: grid nodes per axis of the object's distance field.
+      starts: starting poses optimised per returned grasp; the one whose re-scored pose is
+        best by the energy's own quality term is kept (:func:`rank_key`: Q, then the
+        frictionless residual, for ``exact_q``; the residual for ``frictionless``; poses
+        penetrating more than ``max_penetration_m`` last). The loop's cost per returned grasp
+        grows about ``starts``-fold.
+      max_penetration_m: deepest penetration (m) of a candidate ranked by its quality.
+      patch_width: a contact geom covered by several spheres (a pad) contacts at the centre of
+        its patch: its spheres' nearest points and normals averaged with weights
+        ``exp(-(gap - smallest gap) / patch_width)`` (m), in the loop and the re-scoring.
     """
 
     steps: int = 300
@@ -86,6 +96,9 @@ class HandSynthesisOptions(NamedTuple):
     ramp: float = 9.0
     init_depth: float = 0.02
     nodes: int = 56
+    starts: int = 4
+    max_penetration_m: float = 0.002
+    patch_width: float = 0.002
 
 
 class HandSynthesisResult(NamedTuple):
@@ -118,6 +131,8 @@ class _Static(NamedTuple):
     low: jax.Array
     high: jax.Array
     contact_index: jax.Array  # (n, k) rows of contact spheres per contact geom (repeats pad)
+    contact_valid: jax.Array  # (n, k) False on the padding repeats
+    patch_width: jax.Array  # (), m
     contact_radius: jax.Array  # (Sc,)
     body_radius: jax.Array  # (Sb,)
     com: jax.Array
@@ -137,11 +152,38 @@ def _pose(prm: _Params, st: _Static) -> HandPose:
     return HandPose(0.01 * prm.pos_cm, prm.quat, joints)
 
 
-def _contact_index(hand: Hand) -> np.ndarray:
+def _contact_rows(hand: Hand) -> list[np.ndarray]:
     owner = np.asarray(hand.contact_spheres.geom)
-    rows = [np.flatnonzero(owner == i) for i in range(len(hand.contact_geoms))]
+    return [np.flatnonzero(owner == i) for i in range(len(hand.contact_geoms))]
+
+
+def _contact_index(hand: Hand) -> np.ndarray:
+    rows = _contact_rows(hand)
     width = max(len(r) for r in rows)
     return np.stack([np.concatenate([r, np.full(width - len(r), r[-1])]) for r in rows])
+
+
+def _contact_valid(hand: Hand) -> np.ndarray:
+    rows = _contact_rows(hand)
+    width = max(len(r) for r in rows)
+    return np.arange(width)[None, :] < np.array([len(r) for r in rows])[:, None]
+
+
+def patch_centres(points, normals, gaps, valid, width):
+    """Point and unit normal of each contact geom from its covering spheres' nearest points.
+
+    ``points``, ``normals`` ``(..., n, k, 3)``, ``gaps`` ``(..., n, k)``, ``valid`` ``(n, k)``:
+    weights ``exp(-(gap - smallest gap) / width)`` over the valid spheres, so a pad lying on a
+    face contacts at the middle of the patch it touches, not at whichever sphere is nearest.
+    """
+    gaps = jnp.where(valid, gaps, jnp.inf)
+    excess = gaps - jnp.min(gaps, axis=-1, keepdims=True)
+    w = jnp.where(valid, jnp.exp(-jnp.where(valid, excess, 0.0) / jnp.maximum(width, 1e-12)), 0.0)
+    w = w / jnp.sum(w, axis=-1, keepdims=True)
+    point = jnp.sum(w[..., None] * points, axis=-2)
+    normal = jnp.sum(w[..., None] * normals, axis=-2)
+    nsq = jnp.sum(normal * normal, axis=-1, keepdims=True)
+    return point, normal / jnp.sqrt(jnp.where(nsq > 0, nsq, 1.0))
 
 
 def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
@@ -149,10 +191,16 @@ def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
     frames = geom_frames(hand, pose)
     near = query(field, contact_spheres(hand, frames))
     gaps = (near.distance - st.contact_radius)[st.contact_index]
-    pick = jnp.take_along_axis(st.contact_index, jnp.argmin(gaps, axis=1)[:, None], axis=1)[:, 0]
+    point, normal = patch_centres(
+        near.point[st.contact_index],
+        near.normal[st.contact_index],
+        gaps,
+        st.contact_valid,
+        st.patch_width,
+    )
     body = query_distance(field, body_spheres(hand, frames))  # penetration needs no normals
     pen = jnp.maximum(st.body_radius - body, 0.0)
-    return near.point[pick], near.normal[pick], jnp.min(gaps, axis=1), pen
+    return point, normal, jnp.min(gaps, axis=1), pen
 
 
 def _grasp(contacts: jax.Array, normals: jax.Array, st: _Static) -> Grasp:
@@ -167,22 +215,28 @@ def _frictionless(g: Grasp) -> jax.Array:
     return -jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
 
 
-def _energy_one(prm: _Params, u, grow, exact, hand: Hand, field: Field, st: _Static, cfg):
-    opts, energy = cfg
-    contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
-    g = _grasp(contacts, normals, st)
-    balance = _frictionless(g)
-    if energy != "exact_q" or exact is False:  # a Python bool: the other branch is not traced
-        score = balance
-    else:
-        score = envelope_value(u, g, LINF) + opts.balance * balance
-        score = score if exact is True else jnp.where(exact, score, balance)
+def _penalised(score, gaps, pen, grow, opts: HandSynthesisOptions):
+    """``-w_q score`` plus the growing distance and penetration terms; aux (score, deepest pen)."""
     total = (
         -opts.w_q * score
         + grow * opts.w_distance * jnp.sum(jnp.abs(gaps))
         + grow * opts.w_penetration * jnp.sum(pen)
     )
     return total, (score, jnp.max(pen))
+
+
+def _energy_frictionless(prm: _Params, grow, hand: Hand, field: Field, st: _Static, opts):
+    """One hand's energy with the frictionless quality term (no exact solver traced)."""
+    contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
+    return _penalised(_frictionless(_grasp(contacts, normals, st)), gaps, pen, grow, opts)
+
+
+def _energy_exact(prm: _Params, u, grow, hand: Hand, field: Field, st: _Static, opts):
+    """One hand's energy with the exact Q's envelope at direction ``u`` plus ``balance`` F."""
+    contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
+    g = _grasp(contacts, normals, st)
+    score = envelope_value(u, g, LINF) + opts.balance * _frictionless(g)
+    return _penalised(score, gaps, pen, grow, opts)
 
 
 # In-loop exact solver: fewer seeds and descents than the scoring defaults.
@@ -215,12 +269,12 @@ def _make_run(hand: Hand, optimizer, cfg):
 
     first_exact = _first_exact(opts)
 
-    def batch_energy(prm, u, grow, field, st, exact):
-        def one(p, v):
-            return _energy_one(p, v, grow, exact, hand, field, st, cfg)
-
-        e, aux = jax.vmap(one)(prm, u)
-        return jnp.sum(e), aux
+    def batch_energy(prm, u, grow, field, st, exact: bool):
+        if exact:
+            e, aux = jax.vmap(lambda p, v: _energy_exact(p, v, grow, hand, field, st, opts))(prm, u)
+        else:
+            e, aux = jax.vmap(lambda p: _energy_frictionless(p, grow, hand, field, st, opts))(prm)
+        return jnp.sum(e), (e, aux)
 
     def step(carry, index):
         prm, opt_state, u, field, st = carry
@@ -234,16 +288,16 @@ def _make_run(hand: Hand, optimizer, cfg):
         grow = 1.0 + opts.ramp * index / max(opts.steps - 1, 1)
         value_grad = jax.value_and_grad(batch_energy, has_aux=True)
         if energy == "exact_q" and first_exact > 0:  # frictionless steps skip the envelope
-            (_, aux), grad = jax.lax.cond(
+            (_, (e, aux)), grad = jax.lax.cond(
                 exact,
                 lambda: value_grad(prm, u, grow, field, st, True),
                 lambda: value_grad(prm, u, grow, field, st, False),
             )
         else:
-            (_, aux), grad = value_grad(prm, u, grow, field, st, energy == "exact_q")
+            (_, (e, aux)), grad = value_grad(prm, u, grow, field, st, energy == "exact_q")
         updates, opt_state = optimizer.update(grad, opt_state, prm)
         prm = optax.apply_updates(prm, updates)
-        return (prm, opt_state, u, field, st), aux[0].mean()
+        return (prm, opt_state, u, field, st), e  # each hand's energy per step
 
     @jax.jit
     def run(prm, field, st):
@@ -341,6 +395,8 @@ def _static(hand: Hand, mesh: Any, opts: HandSynthesisOptions) -> _Static:
         jnp.asarray(hand.joint_low, dtype),
         jnp.asarray(hand.joint_high, dtype),
         jnp.asarray(_contact_index(hand)),
+        jnp.asarray(_contact_valid(hand)),
+        jnp.asarray(opts.patch_width, dtype),
         jnp.asarray(hand.contact_spheres.radius, dtype),
         jnp.asarray(hand.body_spheres.radius, dtype),
         jnp.asarray(mesh.com, dtype),
@@ -375,9 +431,13 @@ def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, 
     near = exact_query(mesh, cs)
     gaps = near.distance - hand.contact_spheres.radius
     index = _contact_index(hand)
-    pick = index[np.arange(len(index)), np.argmin(gaps[:, index], axis=2)]
-    rows = np.arange(len(cs))[:, None]
-    contacts, normals = near.point[rows, pick], near.normal[rows, pick]
+    valid = _contact_valid(hand)
+    contacts, normals = (
+        np.asarray(x)
+        for x in patch_centres(
+            near.point[:, index], near.normal[:, index], gaps[:, index], valid, opts.patch_width
+        )
+    )
     body = exact_query(mesh, bs)
     pen = np.maximum(hand.body_spheres.radius - body.distance, 0.0).max(axis=1)
     lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
@@ -401,9 +461,45 @@ def rescore(hand: Hand, mesh: Any, poses: HandPose, opts: HandSynthesisOptions, 
         q,
         q > 0,
         pen,
-        gaps[rows, pick].max(axis=1),
+        np.where(valid, gaps[:, index], np.inf).min(axis=2).max(axis=1),
         time.perf_counter() - wall0,
     )
+
+
+def take(res: HandSynthesisResult, index: np.ndarray) -> HandSynthesisResult:
+    """The grasps ``index`` of ``res`` (its wall time kept)."""
+    poses = HandPose(*(np.asarray(x)[index] for x in res.poses))
+    fields = {
+        k: np.asarray(getattr(res, k))[index] for k in res._fields if k not in ("poses", "wall_s")
+    }
+    return res._replace(poses=poses, **fields)
+
+
+def frictionless_residual(contacts, normals, com, torque_scale: float) -> np.ndarray:
+    """``|| sum_i (n_i, lam r_i x n_i) ||`` per grasp of ``(B, n, 3)`` contacts and normals."""
+    normals = np.asarray(normals)
+    arms = torque_scale * (np.asarray(contacts) - np.asarray(com))
+    return np.linalg.norm(np.concatenate([normals, np.cross(arms, normals)], -1).sum(1), axis=1)
+
+
+def rank_key(res: HandSynthesisResult, mesh: Any, energy: str, opts: HandSynthesisOptions):
+    """Higher is better: the energy's own quality term, poses past the penetration limit last.
+
+    ``exact_q``: force-closure grasps by Q, then the others by the frictionless residual (the
+    balance term of that energy; Q is 0 on all of them). ``frictionless``: by the residual.
+    """
+    lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
+    residual = frictionless_residual(res.contacts, res.normals, mesh.com, lam)
+    q = np.asarray(res.q)
+    quality = np.where(q > 0, q, -residual) if energy == "exact_q" else -residual
+    pen = np.asarray(res.penetration_m)
+    return np.where(pen <= opts.max_penetration_m, quality, -1e6 - pen)
+
+
+def best_of_starts(key: np.ndarray, starts: int) -> np.ndarray:
+    """Index of the best of each run of ``starts`` consecutive candidates by ``key``."""
+    groups = np.asarray(key).reshape(-1, starts)
+    return np.arange(len(groups)) * starts + np.argmax(groups, axis=1)
 
 
 def synthesize(
@@ -417,6 +513,9 @@ def synthesize(
 ) -> HandSynthesisResult:
     """Optimise ``batch`` grasps of ``hand`` on ``mesh`` (a :class:`jaxgws.ObjectMesh`).
 
+    ``batch * options.starts`` hands are optimised in one batch and the best of each
+    ``options.starts`` is returned (see :class:`HandSynthesisOptions`).
+
     Raises:
       ValueError: unknown ``energy``, ``batch < 1``, bad options.
     """
@@ -429,10 +528,20 @@ def synthesize(
         raise ValueError("options: steps must be >= 0 and exact_every >= 1")
     if not 0.0 <= opts.exact_phase <= 1.0:
         raise ValueError(f"options.exact_phase must be in [0, 1], got {opts.exact_phase}")
+    if not isinstance(opts.starts, int | np.integer) or opts.starts < 1:
+        raise ValueError(f"options.starts must be a positive int, got {opts.starts!r}")
+    for name in ("max_penetration_m", "patch_width"):
+        if not getattr(opts, name) >= 0.0:
+            raise ValueError(f"options.{name} must be >= 0, got {getattr(opts, name)}")
     wall0 = time.perf_counter()
     field = _field_cached(mesh, int(opts.nodes))
     st = _static(hand, mesh, opts)
-    prm = _params(initial_poses(hand, mesh, batch, seed, opts.init_depth), hand)
-    run = _run_for(hand, opts, energy)
+    count = batch * int(opts.starts)
+    prm = _params(initial_poses(hand, mesh, count, seed, opts.init_depth), hand)
+    # The planner's fields do not change the program: one compilation for any of them.
+    run = _run_for(hand, opts._replace(starts=1, max_penetration_m=0.0, patch_width=0.0), energy)
     prm, _ = run(prm, field, st)
-    return rescore(hand, mesh, _pose(prm, st), opts, wall0)
+    res = rescore(hand, mesh, _pose(prm, st), opts, wall0)
+    if opts.starts > 1:
+        res = take(res, best_of_starts(rank_key(res, mesh, energy, opts), int(opts.starts)))
+    return res._replace(wall_s=time.perf_counter() - wall0)
