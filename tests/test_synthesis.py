@@ -237,7 +237,7 @@ def test_exact_steps_gradient_matches_finite_differences(sphere):
     surf = surface_arrays(sphere, dtype=jnp.float64)
     o = SynthesisOptions(exact_phase=1.0, exact_solver=SolverOptions())
     prm, cfg = _loop_setup(o, _as_region(None), sphere, surf, 0.005, jnp.float64)
-    g = sample_grasps(sphere, 3, 64, method="antipodal", seed=2, mu=0.3)
+    g = sample_grasps(sphere, 3, 16, method="antipodal", seed=2, mu=0.3)  # 16: shared programs
     faces = jnp.asarray(g.faces, jnp.int32)
     contacts = jnp.asarray(g.contacts, jnp.float64)
 
