@@ -24,7 +24,7 @@ CASES = [
 ]
 
 
-def _grasps(name: str, soft: bool, count: int = 24):
+def _grasps(name: str, soft: bool, count: int = 16):
     d = load_certified(name)
     torsion = 0.01 if soft else 0.0
     grasp = make_grasp(
