@@ -18,7 +18,7 @@ from jaxgws.reference import certified_q
 from jaxgws.solver import SolverOptions, compile_for, ferrari_canny, quality, solve_direction
 from jaxgws.solver.norms import HARD, L1, LINF
 from jaxgws.solver.per_grasp import _start_order, screws_per_contact, start_levels
-from jaxgws.solver.program import _engine, merge_starts
+from jaxgws.solver.program import _engine, _inlined, merge_starts
 from jaxgws.solver.rows import _compact, _over_open
 from jaxgws.solver.support import support_value
 from jaxgws.solver.xla_options import cpu_options
@@ -206,6 +206,11 @@ def test_no_recompile_for_same_shapes(drill):
     ferrari_canny(c + 1e-3, n, com + 1e-3, mu=0.35).block_until_ready()
     ferrari_canny(c[:12], n[:12], com, mu=0.3).block_until_ready()  # pads to 16 as well
     assert _compiled() == before
+    # An eager gradient solves with the same program; only h(u*) is differentiated apart.
+    inlined = _inlined._cache_size()
+    grad = jax.grad(lambda p: ferrari_canny(p, n, com, mu=0.3).sum())(jnp.asarray(c))
+    assert _compiled() == before and _inlined._cache_size() == inlined
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_chunks_run_the_listed_rows_in_order_and_skip_the_rest():
