@@ -55,9 +55,12 @@ def _lowest(values: jax.Array, k: int) -> jax.Array:
         # argmin as two plain reductions: XLA's CPU code for the variadic (value, index) reduce
         # of argmin is several times slower.
         i = jnp.min(jnp.where(values == jnp.min(values), index, values.shape[0]))
-        # inf is above ``big``: never picked again while others remain
-        return values.at[i].set(jnp.inf), picked.at[j].set(i)
+        # inf is above ``big``: never picked again while others remain. Selects, not scatters:
+        # a scatter at a per-grasp index becomes a loop over the batch of its own under vmap.
+        values = jnp.where(index == i, jnp.inf, values)
+        return values, jnp.where(slots == j, i, picked)
 
+    slots = jnp.arange(k)
     return jax.lax.fori_loop(0, k, pick, (values, jnp.zeros(k, index.dtype)))[1]
 
 
