@@ -23,18 +23,16 @@ import numpy as np
 from jaxgws.grasp import Grasp
 from jaxgws.solver.descent import descend_steps, exact_value
 from jaxgws.solver.norms import ContactModel, Norm
-from jaxgws.solver.numerics import unit
+from jaxgws.solver.numerics import torque_preconditioner, unit
 from jaxgws.solver.options import SolverOptions
 from jaxgws.solver.per_grasp import (
-    Matrices,
     _above_rounding,
     _finish_one,
     _start_order,
     _value_or_inf,
-    candidates_from,
-    grasp_matrices,
+    pick_candidates,
     polish_schedule,
-    seeds_from,
+    seed_directions,
     start_levels,
 )
 from jaxgws.solver.polish import polish_certified
@@ -49,7 +47,7 @@ from jaxgws.solver.rows import (
     _pow2,
     _take,
 )
-from jaxgws.solver.support import matrix_values
+from jaxgws.solver.support import contact_matrices, lever_arms, matrix_values
 from jaxgws.solver.xla_options import options_for
 
 
@@ -81,15 +79,15 @@ class _Descents(NamedTuple):
     kept: jax.Array
 
 
-def _seed_chunk(matrices: Matrices, norm: Norm, options: SolverOptions) -> _Seeded:
+def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions) -> _Seeded:
     """Seeds ``(b, k, 6)``, the best one ``(b, 6)`` and its exact value ``(b,)``, and the descents'
-    starts ``(b, S, 6)`` (preconditioned), from the :class:`Matrices` of ``b`` grasps."""
+    starts ``(b, S, 6)`` (preconditioned)."""
 
-    def one(m: Matrices):
-        seeds = seeds_from(m, norm, options)
-        c, B = m.c, m.B
+    def one(g: Grasp):
+        seeds = seed_directions(g, norm, model, options)
+        c, B = contact_matrices(g, model)
         values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
-        y = unit(seeds / m.scale)
+        y = unit(seeds / torque_preconditioner(lever_arms(g)))
         order = _start_order(values, options, y)  # its first is the best seed
         y0 = y[order]
         best = seeds[order[0]]
@@ -97,7 +95,7 @@ def _seed_chunk(matrices: Matrices, norm: Norm, options: SolverOptions) -> _Seed
         value = _above_rounding(norm.combine(matrix_values(best, c, B)), best, c, B)
         return _Seeded(seeds, best, value, y0)
 
-    return jax.vmap(one)(matrices)
+    return jax.vmap(one)(grasp)
 
 
 def merge_starts(y: jax.Array, kept: jax.Array, distance: float) -> jax.Array:
@@ -133,7 +131,9 @@ def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     )
 
 
-def _descend_open(matrices: Matrices, y0: jax.Array, open_: jax.Array, norm: Norm, options):
+def _descend_open(
+    grasp: Grasp, y0: jax.Array, open_: jax.Array, norm: Norm, model: ContactModel, options
+):
     """The descended starts ``(b, S, 6)`` of the open grasps (NaN rows: merged starts).
 
     The descents run one row per start, on the starts still kept, in pieces that end at the steps
@@ -149,11 +149,12 @@ def _descend_open(matrices: Matrices, y0: jax.Array, open_: jax.Array, norm: Nor
         index, rows_kept = _compact(state.kept.reshape(-1), chunk)
 
         def run(rows, part):
-            def one(c: jax.Array, B: jax.Array, scale: jax.Array, y, level):
+            def one(g: Grasp, y: jax.Array, level: jax.Array):
+                c, B = contact_matrices(g, model)
+                scale = torque_preconditioner(lever_arms(g))
                 return descend_steps(y, level, c, B, scale, norm, options.descent, first, steps)
 
-            m = _take(matrices, rows // count)
-            return jax.vmap(one)(m.c, m.B, m.scale, *part)
+            return jax.vmap(one)(_take(grasp, rows // count), *part)
 
         flat = (state.y.reshape(-1, 6), state.level.reshape(-1))
         y, level = _over_open(index, rows_kept, chunk, run, flat)
@@ -184,7 +185,7 @@ class _PolishState(NamedTuple):
     pending: jax.Array
 
 
-def _polish_open(matrices: Matrices, polish_from, value, open_, norm: Norm, options):
+def _polish_open(grasp, polish_from, value, open_, norm: Norm, model: ContactModel, options):
     """The best direction ``(b, 6)`` of every open grasp, polishing only while it pays.
 
     The best descent result is polished with each threshold in turn until a polish lands on a KKT
@@ -202,16 +203,17 @@ def _polish_open(matrices: Matrices, polish_from, value, open_, norm: Norm, opti
         index, pending = _compact(state.pending, chunk)
 
         def run(rows, part: _PolishState) -> _PolishState:
-            m, from_ = _take((matrices, polish_from), rows)
+            g, from_ = _take((grasp, polish_from), rows)
             u0 = schedule.start(k, from_, part.best, part.last)
 
-            def one(c: jax.Array, B: jax.Array, u0: jax.Array):
+            def one(g: Grasp, u0: jax.Array):
+                c, B = contact_matrices(g, model)
                 u, kkt = polish_certified(
                     u0, c, B, norm, threshold[k], options.polish_iterations, local[k]
                 )
                 return u, _value_or_inf(u, c, B, norm), kkt
 
-            u, v, kkt = jax.vmap(one)(m.c, m.B, u0)
+            u, v, kkt = jax.vmap(one)(g, u0)
             better = v < part.value
             return _PolishState(
                 jnp.where(better[:, None], u, part.best),
@@ -230,45 +232,40 @@ def _polish_open(matrices: Matrices, polish_from, value, open_, norm: Norm, opti
 def _solve_rows(
     grasp: Grasp, valid: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
 ):
-    """The solver's unit direction ``(b, 6)`` and its value ``(b,)`` (0 at rounding level) for the
-    grasps of one device (``valid`` ``(b,)``: the rows that are grasps rather than padding), as
-    one program.
+    """The solver's unit direction ``(b, 6)`` for the grasps of one device (``valid`` ``(b,)``:
+    the rows that are grasps rather than padding), as one program.
 
     The seeds are scored on every row; the grasps where a seed certifies Q = 0 (most sampled
     candidates that are not force closure) and the padding skip the rest: the descent, the
     candidates and the polish run over fixed chunks of the rows still open, gathered in order, and
-    stop after them. Every stage reads the grasps' :class:`Matrices`, built once.
+    stop after them.
     """
     b = grasp.mu.shape[0]
-    matrices = jax.vmap(lambda g: grasp_matrices(g, model))(grasp)
+    static = (norm, model, options)
     seeds, best, value, y0 = _in_chunks(
-        lambda m: _seed_chunk(m, norm, options), matrices, _chunk(b, SEED_CHUNK)
+        lambda g: _seed_chunk(g, *static), grasp, _chunk(b, SEED_CHUNK)
     )  # a _Seeded of the rows
     open_ = valid & ~(value <= options.force_closure_tol)
-    found = _descend_open(matrices, y0, open_, norm, options)
+    found = _descend_open(grasp, y0, open_, *static)
 
     chunk = _chunk(b, REFINE_CHUNK)
     index, count = _compact(open_, chunk)
 
     def candidates(rows, part):
-        def one(m: Matrices, s: jax.Array, y: jax.Array):
-            polish_from = candidates_from(m, s, y, norm, options)
-            return polish_from, _value_or_inf(polish_from[0], m.c, m.B, norm)
+        def one(g: Grasp, s: jax.Array, y: jax.Array):
+            polish_from = pick_candidates(g, s, y, *static)
+            c, B = contact_matrices(g, model)
+            return polish_from, _value_or_inf(polish_from[0], c, B, norm)
 
-        return jax.vmap(one)(*_take((matrices, seeds, found), rows))
+        return jax.vmap(one)(*_take((grasp, seeds, found), rows))
 
     count_p = options.polish_candidates
     polish_from = jnp.broadcast_to(
         best[:, None], (b, min(count_p, seeds.shape[1] + y0.shape[1]), 6)
     )
     polish_from, start_value = _over_open(index, count, chunk, candidates, (polish_from, value))
-    polished = _polish_open(matrices, polish_from, start_value, open_, norm, options)
-    u = jnp.where(open_[:, None], polished, best)
-
-    def value_at(u: jax.Array, m: Matrices) -> jax.Array:
-        return _above_rounding(norm.combine(matrix_values(u, m.c, m.B)), u, m.c, m.B)
-
-    return u, jax.vmap(value_at)(u, matrices)
+    polished = _polish_open(grasp, polish_from, start_value, open_, *static)
+    return jnp.where(open_[:, None], polished, best)
 
 
 def _layout(count: int, share: int, parts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -289,9 +286,8 @@ def _layout(count: int, share: int, parts: int) -> tuple[np.ndarray, np.ndarray,
 def _on_devices(
     grasp: Grasp, valid: jax.Array, norm: Norm, model: ContactModel, options, devices: tuple
 ):
-    """:func:`_solve_rows` (direction and value) on every device's share of the rows
-    (``shard_map`` over a 1-D mesh of ``devices``, no collective), or on the rows as they are for
-    one device."""
+    """:func:`_solve_rows` on every device's share of the rows (``shard_map`` over a 1-D mesh of
+    ``devices``, no collective), or on the rows as they are for one device."""
     static = (norm, model, options)
     if len(devices) == 1:
         return _solve_rows(grasp, valid, *static)
@@ -356,7 +352,7 @@ def _directions_inlined(
     # The barrier keeps the caller's operations on the inputs out of the solver's fusions and
     # the padding mask from being folded in, so that the program computes what it does eagerly.
     solve, valid = jax.lax.optimization_barrier((solve, jnp.asarray(valid)))
-    u = _inlined(solve, valid, norm, model, options, devices)[0]
+    u = _inlined(solve, valid, norm, model, options, devices)
     return u if held is None else u[held]
 
 
@@ -374,7 +370,12 @@ class _Engine:
         self.executables: dict = {}
 
         def program(valid: jax.Array, *leaves: jax.Array):
-            u, q = _on_devices(Grasp(*leaves), valid, norm, model, options, devices)
+            grasp = Grasp(*leaves)
+            u = _on_devices(grasp, valid, norm, model, options, devices)
+            c, B = jax.vmap(lambda g: contact_matrices(g, model))(grasp)
+            q = jax.vmap(
+                lambda u, c, B: _above_rounding(norm.combine(matrix_values(u, c, B)), u, c, B)
+            )(u, c, B)
             closure = q > options.force_closure_tol
             return jnp.where(closure, q, 0.0), u, closure
 
