@@ -13,6 +13,13 @@ import jaxgws  # noqa: E402
 from jaxgws.geometry.surface import closest_point_mesh, surface_arrays  # noqa: E402
 from jaxgws.hands import HandPose, HandSynthesisOptions, load, synthesize  # noqa: E402
 from jaxgws.hands import loop as L  # noqa: E402
+from jaxgws.hands.energy import (  # noqa: E402
+    EXACT_Q,
+    FRICTIONLESS,
+    energy_of,
+    frictionless_residual,
+    frictionless_term,
+)
 from jaxgws.hands.field import build_field, exact_query, query  # noqa: E402
 from jaxgws.hands.kinematics import forward, local_frames  # noqa: E402
 from jaxgws.hands.loop import initial_poses, rescore  # noqa: E402
@@ -148,7 +155,7 @@ def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
     start = rescore(
         allegro, mustard, initial_poses(allegro, mustard, 6, 3, opts.init_depth), opts, 0.0
     )
-    res = synthesize(allegro, mustard, batch=6, seed=3, energy="frictionless", options=opts)
+    res = synthesize(allegro, mustard, batch=6, seed=3, energy=FRICTIONLESS, options=opts)
     assert res.q.shape == (6,) and res.contacts.shape == (6, 4, 3)
     assert res.q.mean() > start.q.mean() + 0.01
     assert res.penetration_m.max() < 0.003
@@ -163,7 +170,17 @@ def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
     )
     arms = (res.contacts - mustard.com) / mustard.length
     wrench = np.concatenate([res.normals, np.cross(arms, res.normals)], axis=2).sum(axis=1)
-    residual = np.linalg.norm(wrench, axis=1).reshape(3, 2)
+    residual = np.linalg.norm(wrench, axis=1)
+    # The ranking's residual is the loop's frictionless term on these poses (and a NumPy sum's).
+    st = L._static(allegro, mustard, opts)
+    term = jax.jit(jax.vmap(lambda c, n: frictionless_term(L._grasp(c, n, st))))
+    loop_term = np.asarray(term(jnp.asarray(res.contacts), jnp.asarray(res.normals)))
+    ranked = frictionless_residual(res.contacts, res.normals, mustard.com, 1.0 / mustard.length)
+    assert np.ptp(residual) > 0.01  # distinct poses
+    np.testing.assert_allclose(ranked, -loop_term, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ranked, residual, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(L.rank_key(res, mustard, FRICTIONLESS, opts), -ranked, atol=1e-15)
+    residual = residual.reshape(3, 2)
     assert np.all(res.penetration_m <= opts.max_penetration_m)
     kept = 2 * np.arange(3) + np.argmin(residual, axis=1)
     np.testing.assert_allclose(pairs.q, res.q[kept], rtol=1e-12, atol=1e-15)
@@ -202,8 +219,9 @@ def test_exact_q_energy_gradient_reaches_wrist_and_joints(allegro, mustard):
 
 def test_exact_phase_starts_with_the_frictionless_energy(allegro, mustard):
     opts = HandSynthesisOptions(nodes=24, steps=200, exact_phase=0.3)
-    assert L._first_exact(opts) == 140
-    assert L._first_exact(opts._replace(exact_phase=1.0)) == 0
+    assert EXACT_Q.first_exact(opts) == 140
+    assert EXACT_Q.first_exact(opts._replace(exact_phase=1.0)) == 0
+    assert FRICTIONLESS.first_exact(opts._replace(exact_phase=1.0)) == 200  # never exact
     field = build_field(mustard, nodes=24)
     st = L._static(allegro, mustard, opts)
     prm = jax.tree_util.tree_map(
@@ -242,6 +260,8 @@ def test_bad_input(allegro, mustard, tmp_path):
         load(str(bad), contacts=["a", "b"])
     with pytest.raises(ValueError, match="energy must be one of"):
         synthesize(allegro, mustard, energy="pyramid")
+    with pytest.raises(ValueError, match="energy must be one of"):
+        synthesize(allegro, mustard, energy=EXACT_Q.uses_q)
     with pytest.raises(ValueError, match="batch must be a positive int"):
         synthesize(allegro, mustard, batch=0)
     with pytest.raises(ValueError, match="options.starts must be a positive int"):
@@ -290,8 +310,11 @@ def test_rank_key_force_closure_first_then_balance_penetration_last(mustard):
         distance_m=None,
         wall_s=0.0,
     )
-    exact = L.rank_key(res, mustard, "exact_q", opts)
-    plain = L.rank_key(res, mustard, "frictionless", opts)
+    exact = L.rank_key(res, mustard, EXACT_Q, opts)
+    plain = L.rank_key(res, mustard, FRICTIONLESS, opts)
+    # Names are the values' at the boundaries (CLI, benchmark files).
+    assert energy_of("exact_q") is EXACT_Q and energy_of("frictionless") is FRICTIONLESS
+    np.testing.assert_array_equal(L.rank_key(res, mustard, "exact_q", opts), exact)
     assert list(np.argsort(-exact)) == [1, 0, 2, 3]  # FC by Q, then balanced, unbalanced, pen
     np.testing.assert_allclose(plain[:3], [0.0, 0.0, -np.sqrt(2 + (lam * 0.03) ** 2)], rtol=1e-12)
     assert plain[3] < -1e5 and exact[3] < -1e5

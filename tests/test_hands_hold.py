@@ -296,13 +296,16 @@ def test_cli_hand_passes_exact_phase_and_starts_to_the_loop(monkeypatch):
     from jaxgws.hands import cli as hand_cli
 
     seen = {}
-    monkeypatch.setattr(hands, "synthesize", lambda *a, options, **k: seen.setdefault("o", options))
+    monkeypatch.setattr(
+        hands, "synthesize", lambda *a, options, energy, **k: seen.update(o=options, e=energy)
+    )
     args = argparse.Namespace(
         steps=40, mu=0.5, torque_scale=None, lr=None, exact_phase=0.6, method="exact_q",
         batch=2, seed=0, starts=2,
     )  # fmt: skip
     hand_cli._synthesize(args, None, None)
     assert seen["o"].exact_phase == 0.6 and seen["o"].steps == 40 and seen["o"].starts == 2
+    assert seen["e"] is hands.EXACT_Q  # --method's name, looked up once
     seen.clear()
     hand_cli._synthesize(_without(args, "exact_phase", "starts"), None, None)
     assert seen["o"].exact_phase == hands.HandSynthesisOptions().exact_phase

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxgws.hands.energy import FRICTIONLESS
 from jaxgws.hands.loop import HandSynthesisOptions, HandSynthesisResult, synthesize, take
 from jaxgws.hands.model import Hand
 
@@ -34,7 +35,7 @@ def sample_poses(
         hand,
         mesh,
         batch=count * int(opts.starts),
-        energy="frictionless",
+        energy=FRICTIONLESS,
         seed=seed,
         options=opts._replace(w_q=0.0, starts=1),
     )

@@ -19,7 +19,9 @@ import time
 
 import numpy as np
 
-METHODS = ("exact_q", "frictionless", "sampled")
+from jaxgws.hands.energy import ENERGIES
+
+METHODS = (*ENERGIES, "sampled")  # the loop's energies by name, and the random baseline
 DEFAULT_MU = 0.5  # the hand loop's friction, also the hold test's sliding friction
 SHOWN = 3  # grasps drawn in the picture
 
@@ -143,9 +145,8 @@ def _synthesize(args: argparse.Namespace, hand, mesh):
     options = HandSynthesisOptions()._replace(**fields)
     if args.method == "sampled":
         return sample_poses(hand, mesh, args.batch, args.seed, options=options)
-    return synthesize(
-        hand, mesh, batch=args.batch, energy=args.method, seed=args.seed, options=options
-    )
+    energy = ENERGIES[args.method]
+    return synthesize(hand, mesh, batch=args.batch, energy=energy, seed=args.seed, options=options)
 
 
 def _arrays(args, hand, mesh, res, held, order) -> dict:

@@ -9,11 +9,11 @@ direction and its approach axis pointing in. One jitted ``lax.scan`` then minimi
 - ``S``: exact Q of the contacts (the object's nearest surface points to the contact geoms, the
   mesh's inward normals there) in its signed form (:func:`jaxgws.synthesis.surrogate.envelope_value` at the
   exact solver's minimising direction, recomputed every ``exact_every`` steps): ``= Q`` inside
-  force closure, ``<= 0`` outside, with the envelope gradient; ``energy="frictionless"`` uses
-  DexGraspNet's ``-|| sum_i (n_i, lam r_i x n_i) ||`` (unit normal forces) in its place. With
-  ``exact_phase < 1`` the exact-Q energy uses that frictionless term in the steps before its
-  exact phase (the last ``exact_phase`` share of the steps), and ``balance`` times it beside Q
-  in the exact phase;
+  force closure, ``<= 0`` outside, with the envelope gradient; the energy
+  :data:`~jaxgws.hands.energy.FRICTIONLESS` uses DexGraspNet's ``-|| sum_i (n_i, lam r_i x n_i) ||``
+  (unit normal forces) in its place. With ``exact_phase < 1`` the exact-Q energy uses that
+  frictionless term in the steps before its exact phase (the last ``exact_phase`` share of the
+  steps), and ``balance`` times it beside Q in the exact phase;
 - ``d_i``: signed gap between contact geom ``i`` and the surface (:mod:`jaxgws.hands.field`);
 - the last term: penetration of the spheres covering every collision geom of the hand.
 
@@ -36,6 +36,13 @@ import numpy as np
 import optax
 
 from jaxgws.grasp import Grasp
+from jaxgws.hands.energy import (
+    EXACT_Q,
+    Energy,
+    energy_of,
+    frictionless_residual,
+    frictionless_term,
+)
 from jaxgws.hands.field import Field, build_field, exact_query, query, query_distance
 from jaxgws.hands.kinematics import (
     HandPose,
@@ -49,8 +56,6 @@ from jaxgws.hands.model import Hand
 from jaxgws.solver import SolverOptions, ferrari_canny, solve_direction
 from jaxgws.solver.norms import LINF, SOFT
 from jaxgws.synthesis.surrogate import envelope_value
-
-ENERGIES = ("exact_q", "frictionless")
 
 
 class HandSynthesisOptions(NamedTuple):
@@ -207,14 +212,6 @@ def _grasp(contacts: jax.Array, normals: jax.Array, st: _Static) -> Grasp:
     return Grasp(contacts, normals, st.com, st.mu, st.lam, st.torsion)
 
 
-def _frictionless(g: Grasp) -> jax.Array:
-    """``-|| sum_i (n_i, lam r_i x n_i) ||``: DexGraspNet's force-closure energy, negated."""
-    arms = g.torque_scale * (g.contacts - g.com)
-    w = jnp.concatenate([g.normals, jnp.cross(arms, g.normals)], axis=-1).sum(axis=0)
-    sq = jnp.sum(w * w)
-    return -jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
-
-
 def _penalised(score, gaps, pen, grow, opts: HandSynthesisOptions):
     """``-w_q score`` plus the growing distance and penetration terms; aux (score, deepest pen)."""
     total = (
@@ -228,14 +225,14 @@ def _penalised(score, gaps, pen, grow, opts: HandSynthesisOptions):
 def _energy_frictionless(prm: _Params, grow, hand: Hand, field: Field, st: _Static, opts):
     """One hand's energy with the frictionless quality term (no exact solver traced)."""
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
-    return _penalised(_frictionless(_grasp(contacts, normals, st)), gaps, pen, grow, opts)
+    return _penalised(frictionless_term(_grasp(contacts, normals, st)), gaps, pen, grow, opts)
 
 
 def _energy_exact(prm: _Params, u, grow, hand: Hand, field: Field, st: _Static, opts):
     """One hand's energy with the exact Q's envelope at direction ``u`` plus ``balance`` F."""
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
     g = _grasp(contacts, normals, st)
-    score = envelope_value(u, g, LINF) + opts.balance * _frictionless(g)
+    score = envelope_value(u, g, LINF) + opts.balance * frictionless_term(g)
     return _penalised(score, gaps, pen, grow, opts)
 
 
@@ -259,15 +256,10 @@ def _directions(prm: _Params, hand: Hand, field: Field, st: _Static) -> jax.Arra
     return jax.vmap(one)(prm)
 
 
-def _first_exact(opts: HandSynthesisOptions) -> int:
-    """Index of the first step of the exact phase."""
-    return int(round(opts.steps * (1.0 - opts.exact_phase)))
-
-
 def _make_run(hand: Hand, optimizer, cfg):
     opts, energy = cfg
-
-    first_exact = _first_exact(opts)
+    first_exact = energy.first_exact(opts)
+    any_exact = first_exact < opts.steps  # else neither the solver nor the envelope is traced
 
     def batch_energy(prm, u, grow, field, st, exact: bool):
         if exact:
@@ -279,7 +271,7 @@ def _make_run(hand: Hand, optimizer, cfg):
     def step(carry, index):
         prm, opt_state, u, field, st = carry
         exact = index >= first_exact
-        if energy == "exact_q":
+        if any_exact:
             u = jax.lax.cond(
                 exact & ((index - first_exact) % opts.exact_every == 0),
                 lambda: _directions(prm, hand, field, st),
@@ -287,14 +279,14 @@ def _make_run(hand: Hand, optimizer, cfg):
             )
         grow = 1.0 + opts.ramp * index / max(opts.steps - 1, 1)
         value_grad = jax.value_and_grad(batch_energy, has_aux=True)
-        if energy == "exact_q" and first_exact > 0:  # frictionless steps skip the envelope
+        if 0 < first_exact < opts.steps:  # both phases: frictionless steps skip the envelope
             (_, (e, aux)), grad = jax.lax.cond(
                 exact,
                 lambda: value_grad(prm, u, grow, field, st, True),
                 lambda: value_grad(prm, u, grow, field, st, False),
             )
         else:
-            (_, (e, aux)), grad = value_grad(prm, u, grow, field, st, energy == "exact_q")
+            (_, (e, aux)), grad = value_grad(prm, u, grow, field, st, any_exact)
         updates, opt_state = optimizer.update(grad, opt_state, prm)
         prm = optax.apply_updates(prm, updates)
         return (prm, opt_state, u, field, st), e  # each hand's energy per step
@@ -312,7 +304,7 @@ def _make_run(hand: Hand, optimizer, cfg):
 _RUNS: dict[tuple, Any] = {}
 
 
-def _run_for(hand: Hand, opts: HandSynthesisOptions, energy: str):
+def _run_for(hand: Hand, opts: HandSynthesisOptions, energy: Energy):
     """The jitted loop of one hand, options and energy (kept: a new object reuses its program)."""
     key = (hand.xml_path, hand.contact_names, hand.contact_model, hand.torsion, opts, energy)
     if key not in _RUNS:
@@ -475,23 +467,19 @@ def take(res: HandSynthesisResult, index: np.ndarray) -> HandSynthesisResult:
     return res._replace(poses=poses, **fields)
 
 
-def frictionless_residual(contacts, normals, com, torque_scale: float) -> np.ndarray:
-    """``|| sum_i (n_i, lam r_i x n_i) ||`` per grasp of ``(B, n, 3)`` contacts and normals."""
-    normals = np.asarray(normals)
-    arms = torque_scale * (np.asarray(contacts) - np.asarray(com))
-    return np.linalg.norm(np.concatenate([normals, np.cross(arms, normals)], -1).sum(1), axis=1)
-
-
-def rank_key(res: HandSynthesisResult, mesh: Any, energy: str, opts: HandSynthesisOptions):
+def rank_key(res: HandSynthesisResult, mesh: Any, energy: Energy | str, opts: HandSynthesisOptions):
     """Higher is better: the energy's own quality term, poses past the penetration limit last.
 
-    ``exact_q``: force-closure grasps by Q, then the others by the frictionless residual (the
-    balance term of that energy; Q is 0 on all of them). ``frictionless``: by the residual.
+    ``energy`` (an :class:`~jaxgws.hands.energy.Energy` or its name) ranks by
+    :meth:`~jaxgws.hands.energy.Energy.rank_quality`.
+
+    Raises:
+      ValueError: unknown ``energy``.
     """
+    energy = energy_of(energy)
     lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
     residual = frictionless_residual(res.contacts, res.normals, mesh.com, lam)
-    q = np.asarray(res.q)
-    quality = np.where(q > 0, q, -residual) if energy == "exact_q" else -residual
+    quality = energy.rank_quality(res.q, residual)
     pen = np.asarray(res.penetration_m)
     return np.where(pen <= opts.max_penetration_m, quality, -1e6 - pen)
 
@@ -507,20 +495,20 @@ def synthesize(
     mesh: Any,
     *,
     batch: int = 256,
-    energy: str = "exact_q",
+    energy: Energy | str = EXACT_Q,
     seed: int = 0,
     options: HandSynthesisOptions | None = None,
 ) -> HandSynthesisResult:
     """Optimise ``batch`` grasps of ``hand`` on ``mesh`` (a :class:`jaxgws.ObjectMesh`).
 
     ``batch * options.starts`` hands are optimised in one batch and the best of each
-    ``options.starts`` is returned (see :class:`HandSynthesisOptions`).
+    ``options.starts`` is returned (see :class:`HandSynthesisOptions`). ``energy``: an
+    :class:`~jaxgws.hands.energy.Energy` or its name (``"exact_q"``, ``"frictionless"``).
 
     Raises:
       ValueError: unknown ``energy``, ``batch < 1``, bad options.
     """
-    if energy not in ENERGIES:
-        raise ValueError(f"energy must be one of {ENERGIES}, got {energy!r}")
+    energy = energy_of(energy)
     if not isinstance(batch, int | np.integer) or batch < 1:
         raise ValueError(f"batch must be a positive int, got {batch!r}")
     opts = HandSynthesisOptions() if options is None else options
