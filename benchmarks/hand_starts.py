@@ -5,7 +5,8 @@ other defaults) by each energy, re-scored and hold-tested one by one. The best-o
 read off the same candidates: consecutive runs of k are one returned grasp, kept by
 :func:`jaxgws.hands.loop.rank_key` (the energy's own quality term) or, for comparison, by Q alone
 or the frictionless residual alone. So every k is measured on the same starts, and the k = 1 row
-is what one start per grasp gives. Writes ``benchmarks/results/hand_starts.{json,md}``.
+is what one start per grasp gives. Writes ``benchmarks/results/hand_starts.{json,md}`` (the
+helpers of ``hand_synthesis.py``, beside this file).
 Run: ``python benchmarks/hand_starts.py [--count 96]``.
 """
 
@@ -14,23 +15,26 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
+from hand_synthesis import (  # noqa: E402  (this folder: the script's first path entry)
+    HANDS,
+    OBJECTS,
+    RESULTS,
+    machine,
+    markdown_table,
+    write_results,
+)
 
 from jaxgws.geometry.mesh import load_mesh  # noqa: E402
 from jaxgws.hands import HandSynthesisOptions, load, synthesize  # noqa: E402
+from jaxgws.hands.energy import ENERGIES, Energy, frictionless_residual  # noqa: E402
 from jaxgws.hands.hold import HoldOptions, hold_test  # noqa: E402
-from jaxgws.hands.loop import frictionless_residual, rank_key  # noqa: E402
-from jaxgws.io import atomic_write  # noqa: E402
-
-HANDS = ("allegro", "parallel-jaw")
-OBJECTS = ("004_sugar_box", "006_mustard_bottle", "005_tomato_soup_can")
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+from jaxgws.hands.loop import rank_key  # noqa: E402
 
 
 def best_of(holds: np.ndarray, key: np.ndarray, k: int) -> float:
@@ -40,7 +44,7 @@ def best_of(holds: np.ndarray, key: np.ndarray, k: int) -> float:
     return float(holds[: groups * k].reshape(groups, k)[np.arange(groups), pick].mean())
 
 
-def measure(hand, mesh, energy: str, count: int, seed: int) -> dict:
+def measure(hand, mesh, energy: Energy, count: int, seed: int) -> dict:
     opts = HandSynthesisOptions(starts=1)
     res = synthesize(hand, mesh, batch=count, energy=energy, seed=seed, options=opts)
     holds = np.asarray(hold_test(hand, mesh, res.poses, HoldOptions()).holds)
@@ -62,23 +66,25 @@ def measure(hand, mesh, energy: str, count: int, seed: int) -> dict:
     }
 
 
+COLUMNS = (
+    "hand", "object", "energy", "force closure (1 start)", "hold of FC",
+    "best of 1 / 2 / 3 / 4 (own key)", "best of 4 by Q / by residual",
+)  # fmt: skip
+
+
+def _cells(r: dict) -> list:
+    fc = r["hold_of_force_closure"]
+    return [
+        f"{r['force_closure']:.0%}",
+        "-" if fc is None else f"{fc:.0%}",
+        " / ".join(f"{v:.0%}" for v in r["best_of"]["own"].values()),
+        f"{r['best_of']['q']['4']:.0%} / {r['best_of']['residual']['4']:.0%}",
+    ]
+
+
 def table(results: dict) -> str:
-    head = (
-        "| hand | object | energy | force closure (1 start) | hold of FC | best of 1 / 2 / 3 / 4 "
-        "(own key) | best of 4 by Q / by residual |\n|---|---|---|---|---|---|---|\n"
-    )
-    rows = []
-    for hand, objects in results.items():
-        for obj, energies in objects.items():
-            for energy, r in energies.items():
-                own = " / ".join(f"{v:.0%}" for v in r["best_of"]["own"].values())
-                fc = r["hold_of_force_closure"]
-                rows.append(
-                    f"| {hand} | {obj} | {energy} | {r['force_closure']:.0%} | "
-                    f"{'-' if fc is None else f'{fc:.0%}'} | {own} | "
-                    f"{r['best_of']['q']['4']:.0%} / {r['best_of']['residual']['4']:.0%} |"
-                )
-    return head + "\n".join(rows) + "\n"
+    """The Markdown table of ``{hand: {object: {energy: r}}}``."""
+    return markdown_table(COLUMNS, results, _cells)
 
 
 def main() -> None:
@@ -94,17 +100,15 @@ def main() -> None:
         hand = load(hand_name)
         for obj in args.objects:
             mesh = load_mesh(obj)
-            for energy in ("exact_q", "frictionless"):
+            for name, energy in ENERGIES.items():  # the names key the JSON
                 r = measure(hand, mesh, energy, args.count, args.seed)
-                results.setdefault(hand_name, {}).setdefault(obj, {})[energy] = r
-                print(hand_name, obj, energy, json.dumps(r), flush=True)
-    atomic_write(args.out, lambda fh: fh.write(json.dumps(results, indent=1).encode()))
+                results.setdefault(hand_name, {}).setdefault(obj, {})[name] = r
+                print(hand_name, obj, name, json.dumps(r), flush=True)
     meta = (
         f"{args.count} candidates per row (groups of k consecutive ones), seed {args.seed}; "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores."
+        f"{machine()}"
     )
-    text = f"# Best of k starts per hand grasp\n\n{meta}\n\n{table(results)}"
-    atomic_write(args.out[: -len(".json")] + ".md", lambda fh: fh.write(text.encode()))
+    write_results(args.out, results, "Best of k starts per hand grasp", meta, table(results))
     print(f"wrote {args.out} and its .md")
 
 

@@ -16,7 +16,8 @@ timed. Then the share of force-closure grasps, median and best exact Q (L-inf, m
 largest penetration of the hand's collision spheres (mm), and the share that holds in the MuJoCo
 hold test (:mod:`jaxgws.hands.hold`, default protocol). Writes
 ``benchmarks/results/hand_synthesis.json`` as ``{hand: {object: {method: {...}}}}`` and a Markdown
-table beside it. Run: ``python benchmarks/hand_synthesis.py [--batch 64 --warm]``.
+table beside it (:func:`write_results`, :func:`markdown_table`: ``hand_starts.py`` writes its
+files with them too). Run: ``python benchmarks/hand_synthesis.py [--batch 64 --warm]``.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import json
 import os
 import platform
 import time
+from collections.abc import Callable, Sequence
 
 import jax
 
@@ -36,12 +38,13 @@ import numpy as np  # noqa: E402
 from jaxgws.geometry.mesh import load_mesh  # noqa: E402
 from jaxgws.hands import HandSynthesisOptions, load, sample_poses, synthesize  # noqa: E402
 from jaxgws.hands.decompose import decompose  # noqa: E402
+from jaxgws.hands.energy import ENERGIES  # noqa: E402
 from jaxgws.hands.hold import HoldOptions, hold_test  # noqa: E402
 from jaxgws.io import atomic_write  # noqa: E402
 
 HANDS = ("allegro", "parallel-jaw")
 OBJECTS = ("004_sugar_box", "006_mustard_bottle", "005_tomato_soup_can")
-METHODS = ("exact_q", "frictionless", "sampled")
+METHODS = (*ENERGIES, "sampled")  # the loop's energies by name (the JSON keys), the baseline
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
@@ -50,7 +53,7 @@ def _call(hand, mesh, method: str, batch: int, seed: int, options):
         return sample_poses(
             hand, mesh, batch, seed, HandSynthesisOptions(steps=60, starts=options.starts)
         )
-    return synthesize(hand, mesh, batch=batch, energy=method, seed=seed, options=options)
+    return synthesize(hand, mesh, batch=batch, energy=ENERGIES[method], seed=seed, options=options)
 
 
 def run_method(hand, mesh, method: str, args: argparse.Namespace) -> dict:
@@ -93,21 +96,51 @@ def run_method(hand, mesh, method: str, args: argparse.Namespace) -> dict:
     }
 
 
+def markdown_table(columns: Sequence[str], results: dict, cells: Callable[[dict], list]) -> str:
+    """A row per entry of ``{hand: {object: {name: r}}}``: hand, object, name, then ``cells(r)``."""
+    rows = [
+        (hand, obj, name, *cells(r))
+        for hand, objects in results.items()
+        for obj, entries in objects.items()
+        for name, r in entries.items()
+    ]
+    head = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
+    return head + "\n".join("| " + " | ".join(row) + " |" for row in rows) + "\n"
+
+
+def machine() -> str:
+    """The processor and core count, for the Markdown files' first line."""
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores."
+
+
+def write_results(out: str, results: dict, title: str, meta: str, table_text: str) -> None:
+    """``results`` to ``out`` (JSON) and the Markdown file beside it (title, meta, table)."""
+    atomic_write(out, lambda fh: fh.write(json.dumps(results, indent=1).encode()))
+    text = f"# {title}\n\n{meta}\n\n{table_text}"
+    atomic_write(out[: -len(".json")] + ".md", lambda fh: fh.write(text.encode()))
+
+
+COLUMNS = (
+    "hand", "object", "method", "hold", "force closure", "median Q", "best Q", "max pen. (mm)",
+    "s/grasp", "CPU s/grasp",
+)  # fmt: skip
+
+
+def _cells(r: dict) -> list:
+    return [
+        f"{r['hold']:.0%}",
+        f"{r['force_closure']:.0%}",
+        f"{r['median_q']:.3g}",
+        f"{r['best_q']:.3g}",
+        f"{r['max_penetration_mm']:.1f}",
+        f"{r['s_per_grasp']:.3f}",
+        f"{r.get('cpu_s_per_grasp', float('nan')):.3f}",
+    ]
+
+
 def table(results: dict) -> str:
-    head = (
-        "| hand | object | method | hold | force closure | median Q | best Q | "
-        "max pen. (mm) | s/grasp | CPU s/grasp |\n|---|---|---|---|---|---|---|---|---|---|\n"
-    )
-    rows = []
-    for hand, objects in results.items():
-        for obj, methods in objects.items():
-            for method, r in methods.items():
-                rows.append(
-                    f"| {hand} | {obj} | {method} | {r['hold']:.0%} | {r['force_closure']:.0%} | "
-                    f"{r['median_q']:.3g} | {r['best_q']:.3g} | {r['max_penetration_mm']:.1f} | "
-                    f"{r['s_per_grasp']:.3f} | {r.get('cpu_s_per_grasp', float('nan')):.3f} |"
-                )
-    return head + "\n".join(rows) + "\n"
+    """The Markdown table of ``{hand: {object: {method: r}}}``."""
+    return markdown_table(COLUMNS, results, _cells)
 
 
 def main() -> None:
@@ -142,15 +175,12 @@ def main() -> None:
 
 
 def write(results: dict, args: argparse.Namespace) -> None:
-    atomic_write(args.out, lambda fh: fh.write(json.dumps(results, indent=1).encode()))
     meta = (
         f"batch {args.batch}, steps {args.steps or 'default'}, "
         f"starts {args.starts or HandSynthesisOptions().starts} per grasp, seed {args.seed}, "
-        f"{'timed after compile' if args.warm else 'compile included'}; "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores. {args.note}"
+        f"{'timed after compile' if args.warm else 'compile included'}; {machine()} {args.note}"
     )
-    text = f"# Hand-level synthesis\n\n{meta}\n\n{table(results)}"
-    atomic_write(args.out[: -len(".json")] + ".md", lambda fh: fh.write(text.encode()))
+    write_results(args.out, results, "Hand-level synthesis", meta, table(results))
 
 
 if __name__ == "__main__":
