@@ -17,7 +17,14 @@ from hypothesis import strategies as st
 from jaxgws.reference import certified_q
 from jaxgws.solver import SolverOptions, compile_for, ferrari_canny, quality, solve_direction
 from jaxgws.solver.norms import HARD, L1, LINF
-from jaxgws.solver.per_grasp import _start_order, screws_per_contact, start_levels
+from jaxgws.solver.per_grasp import (
+    _start_order,
+    escalates,
+    escalation_count,
+    escalation_order,
+    screws_per_contact,
+    start_levels,
+)
 from jaxgws.solver.program import _engine, _inlined, merge_starts
 from jaxgws.solver.rows import _compact, _over_open
 from jaxgws.solver.support import support_value
@@ -61,14 +68,21 @@ def test_matches_certified_intervals(name):
     np.testing.assert_allclose(np.linalg.norm(u, axis=-1), 1.0, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["011_banana_n3_linf_ts1"])
-def test_antipodal_pool_misses_within_1e3(name):
+@pytest.mark.parametrize(
+    "name, key",
+    [
+        ("011_banana_n3_linf_ts1", "banana"),
+        ("035_power_drill_n4_linf_ts1", "drill"),
+        ("021_bleach_cleanser_n5_linf_ts1", "cleanser"),
+    ],
+)
+def test_antipodal_pool_misses_within_1e3(name, key):
     """The antipodal pool's grasps that the solver once left 1-4% high (``antipodal_pool_misses``,
     same com, mu and torque scale as the set), in one batch with the set's non-force-closure
     grasps (a program the set's tests compile anyway): within 1e-3 of Q, proved by the certified
-    lower bound since q >= Q; the others stay exactly 0."""
+    lower bound since q >= Q; the others stay exactly 0. The drill's and the cleanser's need the
+    second round of descents (another local minimum; the banana's, the float32 width floor)."""
     d, m = load_certified(name), np.load(DATA / "antipodal_pool_misses.npz")
-    key = name.split("_")[1]
     np.testing.assert_allclose(m[f"{key}_com"], d["com"], rtol=0, atol=1e-15)
     c = np.concatenate([m[f"{key}_contacts"], d["nonfc_contacts"]])
     n = np.concatenate([m[f"{key}_normals"], d["nonfc_normals"]])
@@ -335,6 +349,53 @@ def test_start_spacing_skips_seeds_near_taken_ones():
     assert order(start_best=2) == [0, 1, 2]
     assert order(descent_starts=4) == [0, 2, 4, 1]
     assert order(start_spacing=0.0) == [0, 1, 2]
+
+
+def test_escalation_starts_from_the_best_seeds_no_wide_start_took():
+    """The second round takes the best seeds outside the wide starts (the narrow starts repeat
+    wide ones), at most ``escalation_starts`` and as many as remain."""
+    o = SolverOptions(descent_starts=4, narrow_starts=1, escalation_starts=3)
+    values = jnp.asarray([5.0, 1.0, 4.0, 2.0, 3.0, 0.5, 7.0])
+    order = _start_order(values, o)  # wide: 5, 1, 3; narrow: 5 again
+    assert np.asarray(order).tolist() == [5, 1, 3, 5]
+    assert np.asarray(escalation_order(values, order, o)).tolist() == [4, 2, 0]
+    assert escalation_count(7, o._replace(escalation_starts=9)) == 4  # up to descent_starts
+    assert escalation_count(5, o._replace(escalation_starts=9)) == 2  # the seeds left
+    assert escalation_count(7, o._replace(escalation_starts=0)) == 0
+
+
+def test_escalates_on_distinct_descents_of_close_value():
+    """The cube grasp (six face-centre contacts, com at the centre) is symmetric: the torque
+    directions about x and y have the same value, the lowest. Two descents ending there
+    escalate; the same point twice does not, nor a second point whose value lies beyond the
+    margin, nor a dropped (NaN) row."""
+    from jaxgws.grasp import make_grasp
+    from jaxgws.solver.descent import exact_value
+    from jaxgws.solver.numerics import torque_preconditioner
+    from jaxgws.solver.support import contact_matrices, lever_arms
+
+    axes = np.concatenate([np.eye(3), -np.eye(3)])
+    g = make_grasp(0.05 * axes, -axes, np.zeros(3), mu=0.3)
+    c, B = contact_matrices(g, HARD)
+    scale = torque_preconditioner(lever_arms(g))
+    e = np.eye(6)
+    o = SolverOptions()
+
+    def signal(*rows, **changes):
+        y = jnp.asarray(np.stack(rows))
+        return bool(escalates(y, c, B, scale, LINF, o._replace(**changes)))
+
+    def value(y):
+        return float(exact_value(scale * jnp.asarray(y), c, B, LINF))
+
+    assert np.isclose(value(e[3]), value(e[4]), rtol=1e-12, atol=0)
+    assert signal(e[3], e[4]) and not signal(e[3], e[3])
+    assert not signal(e[3], np.full(6, np.nan)) and signal(e[3], np.full(6, np.nan), e[4])
+    other = (e[3] + 0.1 * e[0]) / np.linalg.norm(e[3] + 0.1 * e[0])
+    gap = value(other) / value(e[3]) - 1
+    assert gap > 0.05
+    assert not signal(e[3], other) and signal(e[3], other, escalation_margin=2 * gap)
+    assert not signal(e[3], e[4], escalation_distance=2.0)  # sqrt(2) apart
 
 
 def test_gradient_matches_finite_differences(banana):

@@ -244,6 +244,7 @@ _LOOP_SOLVER = SolverOptions(
     random_starts=2,
     descent_starts=4,
     polish_candidates=2,
+    escalation_starts=0,
 )
 
 

@@ -30,6 +30,14 @@ class SolverOptions(NamedTuple):
         the skipped seeds, best first, where too few remain). Off by default: it merges fewer
         starts, so the descent costs more.
       start_best: see ``start_spacing``.
+      escalation_starts: a second round of descents, from the best seeds no wide start took (at
+        most this many, up to ``descent_starts``), for the grasps whose first-round descents
+        end in distinct basins of close value: kept descents more than ``escalation_distance``
+        apart (preconditioned unit coordinates) with values within ``escalation_margin``
+        (relative) of the best. There the minimiser's basin is often reached only from a seed
+        ranked low by its value; other grasps skip the round. 0: no second round.
+      escalation_distance: see ``escalation_starts``.
+      escalation_margin: see ``escalation_starts``.
       descent: options of the smoothed Newton descent.
       merge_at: descent steps after which the solver merges starts: a start that lies within
         ``merge_distance`` (in preconditioned unit coordinates) of a better-seeded start of its
@@ -51,6 +59,9 @@ class SolverOptions(NamedTuple):
     narrow_width: float = 0.05
     start_spacing: float = 0.0
     start_best: int = 1
+    escalation_starts: int = 14
+    escalation_distance: float = 0.01
+    escalation_margin: float = 0.02
     descent: DescentOptions = DescentOptions()
     merge_at: tuple[int, ...] = (10, 15, 20, 25)
     merge_distance: float = 1e-4

@@ -46,9 +46,11 @@ def _lowest(values: jax.Array, k: int) -> jax.Array:
     before a batched sort or top-k, so a caller's ``jit`` over batch-sharded grasps would not stay
     data parallel; an argmin partitions along the batch like any reduction, and ``k`` is small.
     """
+    index = jnp.arange(values.shape[0])
+    if k == 0:
+        return index[:0]
     big = jnp.finfo(values.dtype).max
     values = jnp.where(jnp.isfinite(values), jnp.minimum(values, big), big)
-    index = jnp.arange(values.shape[0])
 
     def pick(j, state):  # a loop, not unrolled: each unrolled pick is compiled code of its own
         values, picked = state
@@ -151,6 +153,44 @@ def start_levels(starts: int, options: SolverOptions) -> np.ndarray:
     return np.asarray([0.0] * (starts - narrow) + [level] * narrow)
 
 
+def escalation_count(seeds: int, options: SolverOptions) -> int:
+    """Starts of the second round of descents for a grasp with ``seeds`` seeds: at most
+    ``escalation_starts`` and the first round's count, and no more seeds than its wide starts
+    left."""
+    starts = min(options.descent_starts, seeds)
+    wide = starts - _narrow_count(starts, options)
+    return max(min(options.escalation_starts, starts, seeds - wide), 0)
+
+
+def escalation_order(values: jax.Array, order: jax.Array, options: SolverOptions) -> jax.Array:
+    """Indices ``(E,)`` of the seeds the second round starts from (``E``:
+    :func:`escalation_count`): the best by their ``values`` ``(k,)`` that no wide start of
+    ``order`` (:func:`_start_order`) took, best first."""
+    wide = order.shape[0] - _narrow_count(order.shape[0], options)
+    seeds = jnp.arange(values.shape[0])
+    taken = jnp.any(seeds[:, None] == order[None, :wide], axis=1)
+    return _lowest(jnp.where(taken, jnp.inf, values), escalation_count(values.shape[0], options))
+
+
+def escalates(
+    y: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: Norm, options: SolverOptions
+) -> jax.Array:
+    """Whether ONE grasp's descended ``y`` ``(S, 6)`` (preconditioned; a non-finite row is a
+    dropped start) end in distinct basins of close value, which calls for a second round: a kept
+    descent more than ``escalation_distance`` from the best one, within ``escalation_margin`` of
+    its value, the best value above 0."""
+    kept = jnp.all(jnp.isfinite(y), axis=-1)
+    y = jnp.where(kept[:, None], y, 1.0)
+    values = jax.vmap(lambda y: exact_value(scale * y, c, B, norm))(y)
+    values = jnp.where(kept & jnp.isfinite(values), values, jnp.inf)
+    low = jnp.min(values)
+    at_best = jnp.cumsum(values == low) == 1  # the first start at the lowest value
+    best = jnp.sum(jnp.where((at_best & (values == low))[:, None], y, 0.0), axis=0)
+    far = jnp.sum((y - best) ** 2, axis=-1) > options.escalation_distance**2
+    close = values <= low * (1.0 + options.escalation_margin)
+    return (low > 0) & jnp.isfinite(low) & jnp.any(kept & far & close)
+
+
 def pick_candidates(
     grasp: Grasp,
     seeds: jax.Array,
@@ -171,16 +211,31 @@ def pick_candidates(
 def descend_candidates(
     grasp: Grasp, seeds: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
 ) -> jax.Array:
-    """Descend from the best of ``seeds`` ``(k, 6)``; the directions to polish ``(p, 6)``, the best
-    direction met first (``p = polish_candidates``)."""
+    """Descend from the best of ``seeds`` ``(k, 6)``, and again from the next best where
+    :func:`escalates`; the directions to polish ``(p, 6)``, the best direction met first
+    (``p = polish_candidates``)."""
     c, B = contact_matrices(grasp, model)
     scale = torque_preconditioner(lever_arms(grasp))
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
     y = unit(seeds / scale)
-    y0 = y[_start_order(values, options, y)]
-    levels = jnp.asarray(start_levels(y0.shape[0], options), y0.dtype)
-    y = jax.vmap(lambda y0, l0: descend(y0, c, B, scale, norm, options.descent, l0))(y0, levels)
-    return pick_candidates(grasp, seeds, y, norm, model, options)
+    order = _start_order(values, options, y)
+    levels = jnp.asarray(start_levels(order.shape[0], options), y.dtype)
+
+    def descents(y0: jax.Array, levels: jax.Array) -> jax.Array:
+        return jax.vmap(lambda y0, l0: descend(y0, c, B, scale, norm, options.descent, l0))(
+            y0, levels
+        )
+
+    found = descents(y[order], levels)
+    if escalation_count(seeds.shape[0], options) > 0:
+        more = y[escalation_order(values, order, options)]
+        again = jax.lax.cond(
+            escalates(found, c, B, scale, norm, options),
+            lambda: descents(more, jnp.zeros(more.shape[0], y.dtype)),
+            lambda: jnp.full_like(more, jnp.nan),
+        )
+        found = jnp.concatenate([found, again])
+    return pick_candidates(grasp, seeds, found, norm, model, options)
 
 
 def _value_or_inf(u: jax.Array, c: jax.Array, B: jax.Array, norm: Norm) -> jax.Array:

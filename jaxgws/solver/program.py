@@ -30,6 +30,9 @@ from jaxgws.solver.per_grasp import (
     _finish_one,
     _start_order,
     _value_or_inf,
+    escalates,
+    escalation_count,
+    escalation_order,
     pick_candidates,
     polish_schedule,
     seed_directions,
@@ -58,12 +61,15 @@ class _Seeded(NamedTuple):
       seeds: ``(b, k, 6)`` candidate directions.
       best: ``(b, 6)`` the best seed; value: ``(b,)`` its exact value (0 at rounding level).
       starts: ``(b, S, 6)`` the descents' starts (preconditioned unit coordinates).
+      more: ``(b, S, 6)`` the second round's starts in their first ``E`` rows
+        (:func:`escalation_count`; the rest repeat the first).
     """
 
     seeds: jax.Array
     best: jax.Array
     value: jax.Array
     starts: jax.Array
+    more: jax.Array
 
 
 class _Descents(NamedTuple):
@@ -89,11 +95,13 @@ def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOp
         values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
         y = unit(seeds / torque_preconditioner(lever_arms(g)))
         order = _start_order(values, options, y)  # its first is the best seed
-        y0 = y[order]
+        more = escalation_order(values, order, options)
+        pad = jnp.broadcast_to(order[:1], (order.shape[0] - more.shape[0],))
+        more = jnp.concatenate([more, pad])  # unused rows: the best seed
         best = seeds[order[0]]
         # A best seed at rounding level certifies Q = 0: the grasp skips the descent.
         value = _above_rounding(norm.combine(matrix_values(best, c, B)), best, c, B)
-        return _Seeded(seeds, best, value, y0)
+        return _Seeded(seeds, best, value, y[order], y[more])
 
     return jax.vmap(one)(grasp)
 
@@ -132,14 +140,23 @@ def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def _descend_open(
-    grasp: Grasp, y0: jax.Array, open_: jax.Array, norm: Norm, model: ContactModel, options
+    grasp: Grasp,
+    seeded: _Seeded,
+    open_: jax.Array,
+    norm: Norm,
+    model: ContactModel,
+    options: SolverOptions,
 ):
-    """The descended starts ``(b, S, 6)`` of the open grasps (NaN rows: merged starts).
+    """The descended starts ``(b, R S, 6)`` of the open grasps (NaN rows: merged starts and those
+    of rounds a grasp skips), ``R``: 1, or 2 with escalation.
 
     The descents run one row per start, on the starts still kept, in pieces that end at the steps
     of ``merge_at``; after each, :func:`merge_starts` drops the starts that have joined the path
-    of a better-seeded start of their grasp. Each piece runs the chunks of kept starts only.
+    of a better-seeded start of their grasp. Each piece runs the chunks of kept starts only. The
+    second round (one loop body with the first) descends ``seeded.more`` of the grasps whose first
+    round :func:`escalates`.
     """
+    y0 = seeded.starts
     b, count, _ = y0.shape
     chunk = _chunk(b * count, DESCENT_CHUNK)
     firsts, ends, merging = (jnp.asarray(x) for x in _pieces(options))
@@ -162,11 +179,33 @@ def _descend_open(
         merged = merge_starts(y, state.kept, options.merge_distance)
         return _Descents(y, level, jnp.where(merging[k], merged, state.kept))
 
+    def descents(start: _Descents) -> jax.Array:
+        state = jax.lax.fori_loop(0, firsts.shape[0], piece, start)
+        return jnp.where(state.kept[..., None], state.y, jnp.nan)
+
     kept = jnp.broadcast_to(open_[:, None], (b, count))
     levels = jnp.broadcast_to(jnp.asarray(start_levels(count, options), y0.dtype), (b, count))
-    state = _Descents(y0, levels, kept)
-    state = jax.lax.fori_loop(0, firsts.shape[0], piece, state)
-    return jnp.where(state.kept[..., None], state.y, jnp.nan)
+    more = escalation_count(seeded.seeds.shape[1], options)
+    if more == 0:
+        return descents(_Descents(y0, levels, kept))
+    second = jnp.arange(count) < more  # the rows of ``seeded.more`` that are seeds
+
+    def round_(r, state):
+        found, kept = state
+        start = jnp.where(r == 0, y0, seeded.more)
+        y = descents(_Descents(start, jnp.where(r == 0, levels, 0.0), kept))
+
+        def signal(g: Grasp, y: jax.Array) -> jax.Array:
+            c, B = contact_matrices(g, model)
+            return escalates(y, c, B, torque_preconditioner(lever_arms(g)), norm, options)
+
+        escalating = jax.vmap(signal)(grasp, y) & open_
+        return found.at[r].set(y), escalating[:, None] & second
+
+    # One loop over the two rounds, so that the descent's pieces are compiled once.
+    found = jnp.zeros((2, b, count, 6), y0.dtype)
+    found = jax.lax.fori_loop(0, 2, round_, (found, kept))[0]
+    return jnp.concatenate([found[0], found[1]], axis=1)
 
 
 class _PolishState(NamedTuple):
@@ -242,11 +281,10 @@ def _solve_rows(
     """
     b = grasp.mu.shape[0]
     static = (norm, model, options)
-    seeds, best, value, y0 = _in_chunks(
-        lambda g: _seed_chunk(g, *static), grasp, _chunk(b, SEED_CHUNK)
-    )  # a _Seeded of the rows
+    seeded = _in_chunks(lambda g: _seed_chunk(g, *static), grasp, _chunk(b, SEED_CHUNK))
+    seeds, best, value = seeded.seeds, seeded.best, seeded.value
     open_ = valid & ~(value <= options.force_closure_tol)
-    found = _descend_open(grasp, y0, open_, *static)
+    found = _descend_open(grasp, seeded, open_, *static)
 
     chunk = _chunk(b, REFINE_CHUNK)
     index, count = _compact(open_, chunk)
@@ -261,7 +299,7 @@ def _solve_rows(
 
     count_p = options.polish_candidates
     polish_from = jnp.broadcast_to(
-        best[:, None], (b, min(count_p, seeds.shape[1] + y0.shape[1]), 6)
+        best[:, None], (b, min(count_p, seeds.shape[1] + found.shape[1]), 6)
     )
     polish_from, start_value = _over_open(index, count, chunk, candidates, (polish_from, value))
     polished = _polish_open(grasp, polish_from, start_value, open_, *static)

@@ -234,6 +234,7 @@ _LIGHT = {
     "descent_starts": 4,
     "narrow_starts": 0,
     "polish_candidates": 2,
+    "escalation_starts": 0,  # the loop's steps revisit the grasp anyway
 }
 LOOP_SOLVER = SolverOptions()._replace(
     **{k: v for k, v in _LIGHT.items() if k in SolverOptions._fields}
