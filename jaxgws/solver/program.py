@@ -122,6 +122,34 @@ def merge_starts(y: jax.Array, kept: jax.Array, distance: float) -> jax.Array:
     return jax.lax.fori_loop(1, y.shape[1], merge, kept)
 
 
+def _merge_open(y: jax.Array, kept: jax.Array, merging: jax.Array, options) -> jax.Array:
+    """:func:`merge_starts` (if ``merging``) on the grasps with a kept start, in chunks: the
+    others cost nothing."""
+    chunk = _chunk(y.shape[0], REFINE_CHUNK)
+    index, count = _compact(jnp.any(kept, axis=1) & merging, chunk)
+
+    def run(rows, part):
+        return merge_starts(_take(y, rows), part, options.merge_distance)
+
+    return _over_open(index, count, chunk, run, kept)
+
+
+def _escalating(grasp: Grasp, y: jax.Array, open_: jax.Array, norm, model, options) -> jax.Array:
+    """Whether each grasp's descended ``y`` ``(b, S, 6)`` :func:`escalates` (``(b,)``), on the
+    ``open_`` grasps, in chunks; the others are False."""
+    chunk = _chunk(y.shape[0], REFINE_CHUNK)
+    index, count = _compact(open_, chunk)
+
+    def run(rows, part):
+        def one(g: Grasp, y: jax.Array) -> jax.Array:
+            c, B = contact_matrices(g, model)
+            return escalates(y, c, B, torque_preconditioner(lever_arms(g)), norm, options)
+
+        return jax.vmap(one)(*_take((grasp, y), rows))
+
+    return _over_open(index, count, chunk, run, jnp.zeros(y.shape[0], bool))
+
+
 def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The descent's pieces: first and end step ``(P,)`` of each and whether starts merge after it.
 
@@ -176,8 +204,7 @@ def _descend_open(
         flat = (state.y.reshape(-1, 6), state.level.reshape(-1))
         y, level = _over_open(index, rows_kept, chunk, run, flat)
         y, level = y.reshape(b, count, 6), level.reshape(b, count)
-        merged = merge_starts(y, state.kept, options.merge_distance)
-        return _Descents(y, level, jnp.where(merging[k], merged, state.kept))
+        return _Descents(y, level, _merge_open(y, state.kept, merging[k], options))
 
     def descents(start: _Descents) -> jax.Array:
         state = jax.lax.fori_loop(0, firsts.shape[0], piece, start)
@@ -194,12 +221,7 @@ def _descend_open(
         found, kept = state
         start = jnp.where(r == 0, y0, seeded.more)
         y = descents(_Descents(start, jnp.where(r == 0, levels, 0.0), kept))
-
-        def signal(g: Grasp, y: jax.Array) -> jax.Array:
-            c, B = contact_matrices(g, model)
-            return escalates(y, c, B, torque_preconditioner(lever_arms(g)), norm, options)
-
-        escalating = jax.vmap(signal)(grasp, y) & open_
+        escalating = _escalating(grasp, y, open_ & (r == 0), norm, model, options)
         return found.at[r].set(y), escalating[:, None] & second
 
     # One loop over the two rounds, so that the descent's pieces are compiled once.

@@ -54,25 +54,16 @@ def _over_open(index: jax.Array, count: jax.Array, chunk: int, body, state):
     """``state`` (a pytree of row arrays) after ``body(rows, part)`` on every chunk of the rows
     ``index`` lists that holds one of its first ``count``, in order; the chunks after those are
     skipped. ``rows``: ``(chunk,)`` row indices, ``part``: their rows of ``state``; ``body``
-    returns their new values. The listed rows are gathered once, chunks are updated in place and
-    written back once (rows past ``count`` are computed, on clipped indices, and dropped)."""
-    packed = _take(state, index)
+    returns their new values. Each chunk's rows are gathered and written back in place, so the
+    work follows ``count``, not the batch (rows past ``count`` are computed, on clipped indices,
+    and dropped)."""
 
-    def step(i, packed):
-        start = i * chunk
-        rows = jax.lax.dynamic_slice_in_dim(index, start, chunk)
-        part = jax.tree_util.tree_map(
-            lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk), packed
-        )
-        new = body(rows, part)
-        return jax.tree_util.tree_map(
-            lambda x, v: jax.lax.dynamic_update_slice_in_dim(x, v.astype(x.dtype), start, 0),
-            packed,
-            new,
-        )
+    def step(i, state):
+        rows = jax.lax.dynamic_slice_in_dim(index, i * chunk, chunk)
+        new = body(rows, _take(state, rows))
+        return _put(state, rows, jax.tree_util.tree_map(lambda x, v: v.astype(x.dtype), state, new))
 
-    packed = jax.lax.fori_loop(0, (count + chunk - 1) // chunk, step, packed)
-    return _put(state, index, packed)
+    return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, step, state)
 
 
 def _take(tree, rows: jax.Array):
