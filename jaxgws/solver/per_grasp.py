@@ -178,7 +178,7 @@ def escalates(
     """Whether ONE grasp's descended ``y`` ``(S, 6)`` (preconditioned; a non-finite row is a
     dropped start) end in distinct basins of close value, which calls for a second round: a kept
     descent more than ``escalation_distance`` from the best one, within ``escalation_margin`` of
-    its value, the best value above 0."""
+    its value, the best value above rounding (:func:`rounding_level`) and ``force_closure_tol``."""
     kept = jnp.all(jnp.isfinite(y), axis=-1)
     y = jnp.where(kept[:, None], y, 1.0)
     values = jax.vmap(lambda y: exact_value(scale * y, c, B, norm))(y)
@@ -188,7 +188,10 @@ def escalates(
     best = jnp.sum(jnp.where((at_best & (values == low))[:, None], y, 0.0), axis=0)
     far = jnp.sum((y - best) ** 2, axis=-1) > options.escalation_distance**2
     close = values <= low * (1.0 + options.escalation_margin)
-    return (low > 0) & jnp.isfinite(low) & jnp.any(kept & far & close)
+    # Not on a grasp whose best value is noise: h vanishes on a whole cone of directions there.
+    u = unit(scale * best)
+    closure = (low > rounding_level(u, c, B)) & (low > options.force_closure_tol)
+    return closure & jnp.isfinite(low) & jnp.any(kept & far & close)
 
 
 def pick_candidates(

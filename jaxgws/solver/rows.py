@@ -7,11 +7,12 @@ import jax
 import jax.numpy as jnp
 
 # Rows per chunk of each stage on one device. Seeds: the scoring's intermediates (chunk, ~1300
-# directions, n) then stay in cache. Descent: one row per start.
+# directions, n) then stay in cache. Descent: one row per start; a piece's last chunk is padded,
+# and with 512 rows the second round's few starts ran a whole chunk (sampled candidates 14% slower).
 SEED_CHUNK = 128
 
 
-DESCENT_CHUNK = 512
+DESCENT_CHUNK = 128
 
 
 REFINE_CHUNK = 128
