@@ -19,6 +19,7 @@ from jaxgws.solver import SolverOptions, compile_for, ferrari_canny, quality, so
 from jaxgws.solver.norms import HARD, L1, LINF
 from jaxgws.solver.per_grasp import (
     _start_order,
+    below_coarse,
     escalates,
     escalation_count,
     escalation_order,
@@ -396,6 +397,35 @@ def test_escalates_on_distinct_descents_of_close_value():
     assert gap > 0.05
     assert not signal(e[3], other) and signal(e[3], other, escalation_margin=2 * gap)
     assert not signal(e[3], e[4], escalation_distance=2.0)  # sqrt(2) apart
+
+
+def test_below_coarse_descends_again_in_float64():
+    """A banana grasp with Q ~ 7.6e-8 ends below the float32 steps' width floor (the second
+    round descends its starts again in float64); the cube grasp does not. Q lies in the
+    certified bracket (on two CPU devices it once came out 9.5e-8, above it)."""
+    from jaxgws.grasp import make_grasp
+    from jaxgws.solver.numerics import torque_preconditioner
+    from jaxgws.solver.support import contact_matrices, lever_arms
+
+    d = np.load(DATA / "below_coarse.npz")
+    c, n, com = np.repeat(d["contacts"], 16, 0), np.repeat(d["normals"], 16, 0), d["com"]
+    res = quality(c, n, com, mu=0.3)
+    q = np.asarray(res.q)
+    assert np.all(q >= d["q_lower"]) and np.all(q <= d["q_upper"]), q[0]
+
+    axes = np.concatenate([np.eye(3), -np.eye(3)])
+    cube = make_grasp(0.05 * axes, -axes, np.zeros(3), mu=0.3)
+    tiny = make_grasp(d["contacts"][0], d["normals"][0], com, mu=0.3)
+    o = SolverOptions()
+    for g, u, expected in ((tiny, np.asarray(res.direction)[0], True), (cube, np.eye(6)[3], False)):
+        cm, B = contact_matrices(g, HARD)
+        scale = torque_preconditioner(lever_arms(g))
+        y = jnp.asarray(u) / scale
+        y = jnp.stack([y / jnp.linalg.norm(y), jnp.full(6, jnp.nan)])
+        assert bool(below_coarse(y, cm, B, scale, LINF, o)) is expected
+        assert not bool(
+            below_coarse(y.astype(jnp.float32), cm.astype(jnp.float32), B, scale, LINF, o)
+        )
 
 
 def test_gradient_matches_finite_differences(banana):

@@ -233,17 +233,19 @@ def descend_steps(
     options: DescentOptions,
     start: int | jax.Array,
     steps: int | jax.Array,
+    coarse: bool | jax.Array = True,
 ) -> tuple[jax.Array, jax.Array]:
     """Newton steps ``start, ..., start + steps - 1`` of :func:`descend` (either may be traced)
     from the unit ``y`` ``(6,)`` at continuation ``level`` ``()`` (0 at the first step); returns
     the new ``y`` and level. Steps past the schedule's end leave both as they are.
 
-    With float64 inputs, a piece that starts before ``options.coarse_steps`` runs in float32
-    (the casts of ``y`` and the level are exact both ways). Pieces compose into the whole run
-    when one of them ends at ``coarse_steps``, as the staged solver's do.
+    With float64 inputs and ``coarse`` (a scalar, not per row), a piece that starts before
+    ``options.coarse_steps`` runs in float32 (the casts of ``y`` and the level are exact both
+    ways). Pieces compose into the whole run when one of them ends at ``coarse_steps``, as the
+    staged solver's do.
     """
     level = jnp.asarray(level, y.dtype)
-    coarse = min(options.coarse_steps, options.iterations) if y.dtype == jnp.float64 else 0
+    first_fine = min(options.coarse_steps, options.iterations) if y.dtype == jnp.float64 else 0
 
     def run(dtype):
         def steps_in(state):
@@ -255,13 +257,14 @@ def descend_steps(
 
         return steps_in
 
-    if coarse <= 0:
+    if first_fine <= 0 or coarse is False:
         return _run(y, level, c, B, scale, norm, options, start, steps)
-    if isinstance(start, int):
-        return run(jnp.float32 if start < coarse else y.dtype)((y, level))
+    if isinstance(start, int) and coarse is True:
+        return run(jnp.float32 if start < first_fine else y.dtype)((y, level))
     # One loop per branch: a float32 loop left idle beside the float64 one (or the reverse)
     # slowed every piece by about 17% (4,096 drill grasps), its operands copied in and out.
-    return jax.lax.cond(start < coarse, run(jnp.float32), run(y.dtype), (y, level))
+    in_float32 = (start < first_fine) & coarse
+    return jax.lax.cond(in_float32, run(jnp.float32), run(y.dtype), (y, level))
 
 
 def level_for_width(width: float, options: DescentOptions) -> float:
@@ -283,13 +286,15 @@ def descend(
     norm: Norm,
     options: DescentOptions,
     level: float | jax.Array = 0.0,
+    coarse: bool | jax.Array = True,
 ) -> jax.Array:
     """Run the whole continuation from the unit start ``y0`` ``(6,)`` at continuation ``level``
-    (0: the first width is ``options.width_start``); returns the final unit ``y``.
+    (0: the first width is ``options.width_start``); returns the final unit ``y``. Without
+    ``coarse``, float64 inputs run every step in float64.
 
     ``scale``: ``(6,)`` preconditioner ``s`` with ``u = s * y``.
     """
-    coarse = min(max(options.coarse_steps, 0), options.iterations)
-    rest = options.iterations - coarse
-    y, level = descend_steps(y0, level, c, B, scale, norm, options, 0, coarse)
-    return descend_steps(y, level, c, B, scale, norm, options, coarse, rest)[0]
+    first = min(max(options.coarse_steps, 0), options.iterations)
+    rest = options.iterations - first
+    y, level = descend_steps(y0, level, c, B, scale, norm, options, 0, first, coarse)
+    return descend_steps(y, level, c, B, scale, norm, options, first, rest)[0]

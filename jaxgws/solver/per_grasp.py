@@ -30,8 +30,12 @@ def rounding_level(u: jax.Array, c: jax.Array, B: jax.Array) -> jax.Array:
     A computed ``h(u)`` at or below it cannot be told from 0: the products that make up each
     contact value round to this order whatever the torque scale or the object size.
     """
-    terms = jnp.sum(jnp.abs(c * u)) + jnp.sum(jnp.abs(B * u))
-    return ROUNDING_UNITS * jnp.finfo(u.dtype).eps * terms
+    return ROUNDING_UNITS * jnp.finfo(u.dtype).eps * _terms(u, c, B)
+
+
+def _terms(u: jax.Array, c: jax.Array, B: jax.Array) -> jax.Array:
+    """The size of the terms of ``h(u)``: ``sum_i sum_k |c_ik u_k| + |B_ijk u_k|``."""
+    return jnp.sum(jnp.abs(c * u)) + jnp.sum(jnp.abs(B * u))
 
 
 def _above_rounding(q: jax.Array, u: jax.Array, c: jax.Array, B: jax.Array) -> jax.Array:
@@ -172,13 +176,20 @@ def escalation_order(values: jax.Array, order: jax.Array, options: SolverOptions
     return _lowest(jnp.where(taken, jnp.inf, values), escalation_count(values.shape[0], options))
 
 
-def escalates(
-    y: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: Norm, options: SolverOptions
-) -> jax.Array:
-    """Whether ONE grasp's descended ``y`` ``(S, 6)`` (preconditioned; a non-finite row is a
-    dropped start) end in distinct basins of close value, which calls for a second round: a kept
-    descent more than ``escalation_distance`` from the best one, within ``escalation_margin`` of
-    its value, the best value above rounding (:func:`rounding_level`) and ``force_closure_tol``."""
+class _Ends(NamedTuple):
+    """Where ONE grasp's descents ended: ``kept`` ``(S,)`` (not dropped), their exact
+    ``values`` ``(S,)`` (inf where dropped), the lowest ``low`` and its unit point ``best``
+    ``(6,)`` (preconditioned), and its direction ``u`` ``(6,)``."""
+
+    kept: jax.Array
+    y: jax.Array
+    values: jax.Array
+    low: jax.Array
+    best: jax.Array
+    u: jax.Array
+
+
+def _ends(y: jax.Array, c, B, scale: jax.Array, norm: Norm) -> _Ends:
     kept = jnp.all(jnp.isfinite(y), axis=-1)
     y = jnp.where(kept[:, None], y, 1.0)
     values = jax.vmap(lambda y: exact_value(scale * y, c, B, norm))(y)
@@ -186,12 +197,45 @@ def escalates(
     low = jnp.min(values)
     at_best = jnp.cumsum(values == low) == 1  # the first start at the lowest value
     best = jnp.sum(jnp.where((at_best & (values == low))[:, None], y, 0.0), axis=0)
-    far = jnp.sum((y - best) ** 2, axis=-1) > options.escalation_distance**2
-    close = values <= low * (1.0 + options.escalation_margin)
+    return _Ends(kept, y, values, low, best, unit(scale * best))
+
+
+def _closure(ends: _Ends, c, B, options: SolverOptions) -> jax.Array:
     # Not on a grasp whose best value is noise: h vanishes on a whole cone of directions there.
-    u = unit(scale * best)
-    closure = (low > rounding_level(u, c, B)) & (low > options.force_closure_tol)
-    return closure & jnp.isfinite(low) & jnp.any(kept & far & close)
+    low = ends.low
+    return (
+        jnp.isfinite(low) & (low > rounding_level(ends.u, c, B)) & (low > options.force_closure_tol)
+    )
+
+
+def escalates(
+    y: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: Norm, options: SolverOptions
+) -> jax.Array:
+    """Whether ONE grasp's descended ``y`` ``(S, 6)`` (preconditioned; a non-finite row is a
+    dropped start) end in distinct basins of close value, which calls for a second round from
+    further seeds: a kept descent more than ``escalation_distance`` from the best one, within
+    ``escalation_margin`` of its value, the best value above rounding (:func:`rounding_level`)
+    and ``force_closure_tol``."""
+    e = _ends(y, c, B, scale, norm)
+    far = jnp.sum((e.y - e.best) ** 2, axis=-1) > options.escalation_distance**2
+    close = e.values <= e.low * (1.0 + options.escalation_margin)
+    return _closure(e, c, B, options) & jnp.any(e.kept & far & close)
+
+
+def below_coarse(
+    y: jax.Array, c: jax.Array, B: jax.Array, scale: jax.Array, norm: Norm, options: SolverOptions
+) -> jax.Array:
+    """Whether ONE float64 grasp's best descended value (``y`` as for :func:`escalates`) lies
+    below the float32 steps' width floor (``descent.coarse_rounding`` float32 rounding units of
+    the terms of ``h``): those steps descended a function smoothed wider than Q, and a second
+    round runs the same starts in float64 throughout (a banana grasp with Q = 7.6e-8 ended 25 %
+    high on two CPU devices)."""
+    if c.dtype != jnp.float64 or options.descent.coarse_steps <= 0:
+        return jnp.zeros((), bool)
+    e = _ends(y, c, B, scale, norm)
+    eps32 = float(np.finfo(np.float32).eps)
+    floor = options.descent.coarse_rounding * eps32 * _terms(e.u, c, B)
+    return _closure(e, c, B, options) & (e.low < floor)
 
 
 def pick_candidates(
@@ -215,7 +259,7 @@ def descend_candidates(
     grasp: Grasp, seeds: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
 ) -> jax.Array:
     """Descend from the best of ``seeds`` ``(k, 6)``, and again from the next best where
-    :func:`escalates`; the directions to polish ``(p, 6)``, the best direction met first
+    :func:`escalates` (from the same in float64 where :func:`below_coarse`); the directions to polish ``(p, 6)``, the best direction met first
     (``p = polish_candidates``)."""
     c, B = contact_matrices(grasp, model)
     scale = torque_preconditioner(lever_arms(grasp))
@@ -224,18 +268,27 @@ def descend_candidates(
     order = _start_order(values, options, y)
     levels = jnp.asarray(start_levels(order.shape[0], options), y.dtype)
 
-    def descents(y0: jax.Array, levels: jax.Array) -> jax.Array:
-        return jax.vmap(lambda y0, l0: descend(y0, c, B, scale, norm, options.descent, l0))(
+    def descents(y0: jax.Array, levels: jax.Array, coarse: bool = True) -> jax.Array:
+        return jax.vmap(lambda y0, l0: descend(y0, c, B, scale, norm, options.descent, l0, coarse))(
             y0, levels
         )
 
     found = descents(y[order], levels)
     if escalation_count(seeds.shape[0], options) > 0:
         more = y[escalation_order(values, order, options)]
-        again = jax.lax.cond(
-            escalates(found, c, B, scale, norm, options),
-            lambda: descents(more, jnp.zeros(more.shape[0], y.dtype)),
-            lambda: jnp.full_like(more, jnp.nan),
+        pad = jnp.full((order.shape[0] - more.shape[0], 6), jnp.nan, y.dtype)
+        branch = jnp.where(
+            below_coarse(found, c, B, scale, norm, options),
+            1,
+            jnp.where(escalates(found, c, B, scale, norm, options), 2, 0),
+        )
+        again = jax.lax.switch(
+            branch,
+            [
+                lambda: jnp.full((order.shape[0], 6), jnp.nan, y.dtype),
+                lambda: descents(y[order], levels, coarse=False),
+                lambda: jnp.concatenate([descents(more, jnp.zeros(more.shape[0], y.dtype)), pad]),
+            ],
         )
         found = jnp.concatenate([found, again])
     return pick_candidates(grasp, seeds, found, norm, model, options)

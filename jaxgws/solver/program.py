@@ -30,6 +30,7 @@ from jaxgws.solver.per_grasp import (
     _finish_one,
     _start_order,
     _value_or_inf,
+    below_coarse,
     escalates,
     escalation_count,
     escalation_order,
@@ -134,20 +135,26 @@ def _merge_open(y: jax.Array, kept: jax.Array, merging: jax.Array, options) -> j
     return _over_open(index, count, chunk, run, kept)
 
 
-def _escalating(grasp: Grasp, y: jax.Array, open_: jax.Array, norm, model, options) -> jax.Array:
-    """Whether each grasp's descended ``y`` ``(b, S, 6)`` :func:`escalates` (``(b,)``), on the
-    ``open_`` grasps, in chunks; the others are False."""
+def _escalating(grasp: Grasp, y: jax.Array, open_: jax.Array, norm, model, options):
+    """Whether each grasp's descended ``y`` ``(b, S, 6)`` :func:`escalates` and whether it ends
+    :func:`below_coarse` (both ``(b,)``), on the ``open_`` grasps, in chunks; the others are
+    False."""
     chunk = _chunk(y.shape[0], REFINE_CHUNK)
     index, count = _compact(open_, chunk)
 
     def run(rows, part):
         def one(g: Grasp, y: jax.Array) -> jax.Array:
             c, B = contact_matrices(g, model)
-            return escalates(y, c, B, torque_preconditioner(lever_arms(g)), norm, options)
+            scale = torque_preconditioner(lever_arms(g))
+            return (
+                escalates(y, c, B, scale, norm, options),
+                below_coarse(y, c, B, scale, norm, options),
+            )
 
         return jax.vmap(one)(*_take((grasp, y), rows))
 
-    return _over_open(index, count, chunk, run, jnp.zeros(y.shape[0], bool))
+    none = jnp.zeros(y.shape[0], bool)
+    return _over_open(index, count, chunk, run, (none, none))
 
 
 def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -182,14 +189,15 @@ def _descend_open(
     of ``merge_at``; after each, :func:`merge_starts` drops the starts that have joined the path
     of a better-seeded start of their grasp. Each piece runs the chunks of kept starts only. The
     second round (one loop body with the first) descends ``seeded.more`` of the grasps whose first
-    round :func:`escalates`.
+    round :func:`escalates`, and the first round's starts again, in float64 throughout, of those
+    whose first round ends :func:`below_coarse`.
     """
     y0 = seeded.starts
     b, count, _ = y0.shape
     chunk = _chunk(b * count, DESCENT_CHUNK)
     firsts, ends, merging = (jnp.asarray(x) for x in _pieces(options))
 
-    def piece(k, state: _Descents) -> _Descents:
+    def piece(k, state: _Descents, coarse: jax.Array | bool = True) -> _Descents:
         first, steps = firsts[k], ends[k] - firsts[k]
         index, rows_kept = _compact(state.kept.reshape(-1), chunk)
 
@@ -197,7 +205,9 @@ def _descend_open(
             def one(g: Grasp, y: jax.Array, level: jax.Array):
                 c, B = contact_matrices(g, model)
                 scale = torque_preconditioner(lever_arms(g))
-                return descend_steps(y, level, c, B, scale, norm, options.descent, first, steps)
+                return descend_steps(
+                    y, level, c, B, scale, norm, options.descent, first, steps, coarse
+                )
 
             return jax.vmap(one)(_take(grasp, rows // count), *part)
 
@@ -206,8 +216,9 @@ def _descend_open(
         y, level = y.reshape(b, count, 6), level.reshape(b, count)
         return _Descents(y, level, _merge_open(y, state.kept, merging[k], options))
 
-    def descents(start: _Descents) -> jax.Array:
-        state = jax.lax.fori_loop(0, firsts.shape[0], piece, start)
+    def descents(start: _Descents, coarse: jax.Array | bool = True) -> jax.Array:
+        pieces = functools.partial(piece, coarse=coarse)
+        state = jax.lax.fori_loop(0, firsts.shape[0], pieces, start)
         return jnp.where(state.kept[..., None], state.y, jnp.nan)
 
     kept = jnp.broadcast_to(open_[:, None], (b, count))
@@ -218,15 +229,17 @@ def _descend_open(
     second = jnp.arange(count) < more  # the rows of ``seeded.more`` that are seeds
 
     def round_(r, state):
-        found, kept = state
-        start = jnp.where(r == 0, y0, seeded.more)
-        y = descents(_Descents(start, jnp.where(r == 0, levels, 0.0), kept))
-        escalating = _escalating(grasp, y, open_ & (r == 0), norm, model, options)
-        return found.at[r].set(y), escalating[:, None] & second
+        found, kept, again = state  # again: (b,) the grasps descending their starts again
+        first = r == 0
+        start = jnp.where(first | again[:, None, None], y0, seeded.more)
+        level = jnp.where(first | again[:, None], levels, 0.0)
+        y = descents(_Descents(start, level, kept), coarse=first)
+        basins, fine = _escalating(grasp, y, open_ & first, norm, model, options)
+        return found.at[r].set(y), (basins[:, None] & second) | fine[:, None], fine
 
     # One loop over the two rounds, so that the descent's pieces are compiled once.
     found = jnp.zeros((2, b, count, 6), y0.dtype)
-    found = jax.lax.fori_loop(0, 2, round_, (found, kept))[0]
+    found = jax.lax.fori_loop(0, 2, round_, (found, kept, jnp.zeros(b, bool)))[0]
     return jnp.concatenate([found[0], found[1]], axis=1)
 
 
