@@ -35,7 +35,7 @@ def test_options_do_not_change_results():
     grasp = jax.tree_util.tree_map(np.asarray, grasp)
     options = SolverOptions()
     plain, tuned = _both(lambda g: _seed_chunk(g, LINF, HARD, options))
-    seeds, _, value, starts = plain(grasp)
+    seeds, _, value, starts, _ = plain(grasp)
     np.testing.assert_allclose(tuned(grasp)[2], value, rtol=1e-12)
     rows = np.repeat(np.arange(8), starts.shape[1])
     lanes = jax.tree_util.tree_map(lambda x: x[rows], grasp)
