@@ -177,9 +177,9 @@ def escalation_order(values: jax.Array, order: jax.Array, options: SolverOptions
 
 
 class _Ends(NamedTuple):
-    """Where ONE grasp's descents ended: ``kept`` ``(S,)`` (not dropped), their exact
-    ``values`` ``(S,)`` (inf where dropped), the lowest ``low`` and its unit point ``best``
-    ``(6,)`` (preconditioned), and its direction ``u`` ``(6,)``."""
+    """Where ONE grasp's descents ended: ``kept`` ``(S,)`` (not dropped), their points ``y``
+    ``(S, 6)`` (dropped rows filled), exact ``values`` ``(S,)`` (inf where dropped), the lowest
+    ``low``, its unit point ``best`` ``(6,)`` (preconditioned) and its direction ``u`` ``(6,)``."""
 
     kept: jax.Array
     y: jax.Array
@@ -259,8 +259,8 @@ def descend_candidates(
     grasp: Grasp, seeds: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
 ) -> jax.Array:
     """Descend from the best of ``seeds`` ``(k, 6)``, and again from the next best where
-    :func:`escalates` (from the same in float64 where :func:`below_coarse`); the directions to polish ``(p, 6)``, the best direction met first
-    (``p = polish_candidates``)."""
+    :func:`escalates` (from the same, in float64, where :func:`below_coarse`); the directions
+    to polish ``(p, 6)``, the best direction met first (``p = polish_candidates``)."""
     c, B = contact_matrices(grasp, model)
     scale = torque_preconditioner(lever_arms(grasp))
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
