@@ -148,6 +148,46 @@ def test_query_distance_is_the_distance_of_query(mustard):
     np.testing.assert_allclose(g_alone, g_full, rtol=1e-12, atol=1e-15)
 
 
+def test_corners_match_the_field(mustard):
+    from jaxgws.hands.field import corners, query_distance
+
+    field = build_field(mustard, nodes=12)
+    rng = np.random.default_rng(5)
+    lo, hi = mustard.trimesh.bounds
+    pts = jnp.asarray(rng.uniform(lo - 0.1, hi + 0.1, (64, 3)))  # some beyond the grid
+    full, one = corners(field), corners(field, channels=1)
+    assert full.table.shape == (11, 11, 11, 8, 7) and one.table.shape == (11, 11, 11, 8, 1)
+
+    def summary(f, y):
+        near = query(f, y)
+        return jnp.sum(near.distance) + jnp.sum(jnp.sin(7 * near.point)) + jnp.sum(near.normal)
+
+    for a, b in zip(jax.jit(query)(field, pts), jax.jit(query)(full, pts), strict=True):
+        assert np.ptp(np.asarray(a)) > 0.01
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-14)
+    dist = jax.jit(query_distance)
+    np.testing.assert_allclose(np.asarray(dist(one, pts)), np.asarray(dist(field, pts)), atol=1e-14)
+    grads = [jax.jit(jax.grad(summary, argnums=1))(f, pts) for f in (field, full)]
+    np.testing.assert_allclose(np.asarray(grads[1]), np.asarray(grads[0]), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["allegro", "parallel-jaw"])
+def test_penetration_spheres_are_the_body_spheres(name):
+    # The loop queries a contact sphere once: its body-sphere twin is dropped, none else.
+    hand = load(name)
+    shared, rest = L._shared_spheres(hand)
+    cs, bs = hand.contact_spheres, hand.body_spheres
+    merged = np.concatenate(
+        [
+            np.column_stack([np.asarray(hand.contact_geoms)[cs.geom[shared]], cs.centre[shared]]),
+            np.column_stack([bs.geom[rest], bs.centre[rest]]),
+        ]
+    )
+    ref = np.column_stack([bs.geom, bs.centre])
+    assert len(merged) == len(ref) and len(shared) == len(cs.radius)
+    np.testing.assert_array_equal(np.unique(merged, axis=0), np.unique(ref, axis=0))
+
+
 def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):
     # The frictionless energy keeps this test cheap (no exact solver compiled into the loop);
     # the exact-Q energy's gradient chain is checked below, the re-scored Q here is exact.

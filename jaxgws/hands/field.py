@@ -115,35 +115,79 @@ def build_field(mesh: Any, *, nodes: int = 56, margin: float = 0.05) -> Field:
     return Field(jnp.asarray(lo, dtype), jnp.asarray(spacing, dtype), jnp.asarray(table, dtype))
 
 
-def query(field: Field, x: jax.Array) -> Nearest:
+class Corners(NamedTuple):
+    """A field's grid stored per cell: the eight corner values of every cell side by side.
+
+    The loop's queries then gather one contiguous row per point instead of eight scattered
+    nodes (several times faster under XLA on CPU); same values as the :class:`Field` it came from.
+
+    Attributes:
+      origin, spacing: as the :class:`Field`'s.
+      table: ``(X - 1, Y - 1, Z - 1, 8, C)``: corner ``4 i + 2 j + k`` of cell ``(x, y, z)`` is
+        node ``(x + i, y + j, z + k)`` of the field's table, ``C`` of its channels.
+    """
+
+    origin: jax.Array
+    spacing: jax.Array
+    table: jax.Array
+
+
+def corners(field: Field, channels: int | None = None) -> Corners:
+    """The :class:`Corners` of ``field``, its first ``channels`` channels (None: all seven)."""
+    table = field.table if channels is None else field.table[..., :channels]
+    x, y, z = table.shape[:3]
+    stacked = [
+        table[i : x - 1 + i, j : y - 1 + j, k : z - 1 + k]
+        for i in (0, 1)
+        for j in (0, 1)
+        for k in (0, 1)
+    ]
+    return Corners(field.origin, field.spacing, jnp.stack(stacked, axis=3))
+
+
+def query(field: Field | Corners, x: jax.Array) -> Nearest:
     """Trilinear :class:`Nearest` of points ``x`` ``(..., 3)`` (jit, vmap and grad safe)."""
-    value, extra = _trilinear(field.table, field, x)
-    normal = value[..., 4:]
+    value, extra = _interpolate(field, x)
+    normal = value[..., 4:7]
     nsq = jnp.sum(normal * normal, axis=-1, keepdims=True)
     nok = nsq > 1e-20
     normal = jnp.where(nok, normal / jnp.sqrt(jnp.where(nok, nsq, 1.0)), 0.0)
     return Nearest(value[..., 0] + extra, value[..., 1:4], normal)
 
 
-def query_distance(field: Field, x: jax.Array) -> jax.Array:
-    """The distance of :func:`query` alone: one table channel to gather instead of seven."""
-    value, extra = _trilinear(field.table[..., :1], field, x)
+def query_distance(field: Field | Corners, x: jax.Array) -> jax.Array:
+    """The distance of :func:`query` alone (gathers one channel where the field is a
+    :class:`Field` or a one-channel :class:`Corners`)."""
+    if isinstance(field, Field):
+        field = field._replace(table=field.table[..., :1])
+    value, extra = _interpolate(field, x)
     return value[..., 0] + extra
+
+
+def _interpolate(field: Field | Corners, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    if isinstance(field, Corners):
+        return _trilinear_corners(field, x)
+    return _trilinear(field.table, field, x)
+
+
+def _cell(nodes: jax.Array, origin: jax.Array, spacing: jax.Array, x: jax.Array):
+    """Cell index ``(..., 3)``, position in it ``(..., 3)`` in [0, 1] and the distance from ``x``
+    back to the grid (0 inside it) of points ``x`` on a grid of ``nodes (3,)`` nodes."""
+    rel = (x - origin) / spacing
+    clamped = jnp.clip(rel, 0.0, (nodes - 1).astype(rel.dtype))
+    # Points beyond the grid: the clamped node's distance plus the way back to the grid.
+    beyond = (rel - clamped) * spacing
+    sq = jnp.sum(beyond * beyond, axis=-1)
+    ok = sq > 0
+    extra = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    base = jnp.clip(jnp.floor(clamped).astype(jnp.int32), 0, nodes - 2)
+    return base, clamped - base, extra
 
 
 def _trilinear(table: jax.Array, field: Field, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Trilinear values of ``table`` (the field's grid, any channels) at ``x`` and the distance
     from ``x`` back to the grid (0 inside it)."""
-    shape = jnp.asarray(table.shape[:3])
-    rel = (x - field.origin) / field.spacing
-    clamped = jnp.clip(rel, 0.0, (shape - 1).astype(rel.dtype))
-    # Points beyond the grid: the clamped node's distance plus the way back to the grid.
-    beyond = (rel - clamped) * field.spacing
-    sq = jnp.sum(beyond * beyond, axis=-1)
-    ok = sq > 0
-    extra = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-    base = jnp.clip(jnp.floor(clamped).astype(jnp.int32), 0, shape - 2)
-    frac = clamped - base
+    base, frac, extra = _cell(jnp.asarray(table.shape[:3]), field.origin, field.spacing, x)
     value = jnp.zeros(x.shape[:-1] + table.shape[3:], x.dtype)
     for corner in range(8):
         bits = jnp.asarray([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
@@ -151,3 +195,15 @@ def _trilinear(table: jax.Array, field: Field, x: jax.Array) -> tuple[jax.Array,
         w = jnp.prod(jnp.where(bits == 1, frac, 1.0 - frac), axis=-1)
         value = value + w[..., None] * table[idx[..., 0], idx[..., 1], idx[..., 2]]
     return value, extra
+
+
+def _trilinear_corners(field: Corners, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """:func:`_trilinear` of a :class:`Corners`: one gather of a cell's eight corners."""
+    nodes = jnp.asarray(field.table.shape[:3]) + 1
+    base, frac, extra = _cell(nodes, field.origin, field.spacing, x)
+    c = field.table[base[..., 0], base[..., 1], base[..., 2]].astype(x.dtype)  # (..., 8, C)
+    fx, fy, fz = (frac[..., i, None, None] for i in range(3))
+    c = c[..., 0::2, :] * (1 - fz) + c[..., 1::2, :] * fz  # (..., 4, C): corners (i, j)
+    c = c[..., 0::2, :] * (1 - fy) + c[..., 1::2, :] * fy  # (..., 2, C): corners i
+    c = c[..., 0, :] * (1 - fx[..., 0, :]) + c[..., 1, :] * fx[..., 0, :]
+    return c, extra

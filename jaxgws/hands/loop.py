@@ -43,7 +43,15 @@ from jaxgws.hands.energy import (
     frictionless_residual,
     frictionless_term,
 )
-from jaxgws.hands.field import Field, build_field, exact_query, query, query_distance
+from jaxgws.hands.field import (
+    Corners,
+    Field,
+    build_field,
+    corners,
+    exact_query,
+    query,
+    query_distance,
+)
 from jaxgws.hands.kinematics import (
     HandPose,
     body_spheres,
@@ -51,8 +59,9 @@ from jaxgws.hands.kinematics import (
     contact_spheres,
     forward,
     geom_frames,
+    sphere_centres,
 )
-from jaxgws.hands.model import Hand
+from jaxgws.hands.model import Hand, Spheres
 from jaxgws.solver import SolverOptions, ferrari_canny, solve_direction
 from jaxgws.solver.norms import LINF, SOFT
 from jaxgws.synthesis.surrogate import envelope_value
@@ -139,7 +148,8 @@ class _Static(NamedTuple):
     contact_valid: jax.Array  # (n, k) False on the padding repeats
     patch_width: jax.Array  # (), m
     contact_radius: jax.Array  # (Sc,)
-    body_radius: jax.Array  # (Sb,)
+    shared: jax.Array  # (Sk,) contact spheres that are also body spheres (queried once)
+    rest: Spheres  # the body spheres not among them
     com: jax.Array
     mu: jax.Array
     lam: jax.Array
@@ -191,10 +201,44 @@ def patch_centres(points, normals, gaps, valid, width):
     return point, normal / jnp.sqrt(jnp.where(nsq > 0, nsq, 1.0))
 
 
-def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
-    """Contacts ``(n, 3)``, inward normals ``(n, 3)``, gaps ``(n,)`` and penetrations ``(Sb,)``."""
+class _Grids(NamedTuple):
+    """The object's field as the loop queries it: all channels, and the distance alone."""
+
+    full: Corners
+    distance: Corners
+
+
+def _grids(field: Field) -> _Grids:
+    return _Grids(corners(field), corners(field, channels=1))
+
+
+def _shared_spheres(hand: Hand) -> tuple[np.ndarray, np.ndarray]:
+    """Contact spheres that are body spheres too, and the body spheres that are not among them.
+
+    A contact geom's covering spheres are usually also in ``hand.body_spheres`` (same geom,
+    centre and radius): their distances come from the contact query, not a second one.
+    """
+    cs, bs = hand.contact_spheres, hand.body_spheres
+    geom = np.asarray(hand.contact_geoms)[cs.geom]
+    shared, dropped = [], []
+    for s in range(len(bs.radius)):
+        same = np.flatnonzero(
+            (geom == bs.geom[s])
+            & np.all(np.abs(cs.centre - bs.centre[s]) < 1e-12, axis=1)
+            & (np.abs(cs.radius - bs.radius[s]) < 1e-12)
+        )
+        if len(same):
+            shared.append(same[0])
+            dropped.append(s)
+    return np.asarray(shared, np.int64), np.setdiff1d(np.arange(len(bs.radius)), dropped)
+
+
+def _contacts_of(hand: Hand, pose: HandPose, field: Field | _Grids, st: _Static):
+    """Contacts ``(n, 3)``, inward normals ``(n, 3)``, gaps ``(n,)`` and penetrations ``(Sb,)``
+    (the penetrations in the order shared contact spheres, then the rest)."""
+    full, distance = (field, field) if isinstance(field, Field) else field
     frames = geom_frames(hand, pose)
-    near = query(field, contact_spheres(hand, frames))
+    near = query(full, contact_spheres(hand, frames))
     gaps = (near.distance - st.contact_radius)[st.contact_index]
     point, normal = patch_centres(
         near.point[st.contact_index],
@@ -203,8 +247,13 @@ def _contacts_of(hand: Hand, pose: HandPose, field: Field, st: _Static):
         st.contact_valid,
         st.patch_width,
     )
-    body = query_distance(field, body_spheres(hand, frames))  # penetration needs no normals
-    pen = jnp.maximum(st.body_radius - body, 0.0)
+    rest = query_distance(distance, sphere_centres(frames, st.rest))  # needs no normals
+    pen = jnp.concatenate(
+        [
+            jnp.maximum(st.contact_radius[st.shared] - near.distance[st.shared], 0.0),
+            jnp.maximum(st.rest.radius - rest, 0.0),
+        ]
+    )
     return point, normal, jnp.min(gaps, axis=1), pen
 
 
@@ -296,7 +345,8 @@ def _make_run(hand: Hand, optimizer, cfg):
     def run(prm, field, st):
         opt_state = optimizer.init(prm)
         u = jnp.zeros(prm.pos_cm.shape[:1] + (6,), prm.pos_cm.dtype).at[:, 0].set(1.0)
-        carry, trace = jax.lax.scan(step, (prm, opt_state, u, field, st), jnp.arange(opts.steps))
+        grids = _grids(field)  # once per call: every step's queries gather from it
+        carry, trace = jax.lax.scan(step, (prm, opt_state, u, grids, st), jnp.arange(opts.steps))
         return carry[0], trace
 
     return run
@@ -384,6 +434,8 @@ def initial_poses(hand: Hand, mesh: Any, count: int, seed: int, depth: float) ->
 def _static(hand: Hand, mesh: Any, opts: HandSynthesisOptions) -> _Static:
     dtype = jnp.zeros(()).dtype
     lam = opts.torque_scale if opts.torque_scale is not None else 1.0 / mesh.length
+    shared, rest = _shared_spheres(hand)
+    bs = hand.body_spheres
     return _Static(
         jnp.asarray(hand.joint_low, dtype),
         jnp.asarray(hand.joint_high, dtype),
@@ -391,7 +443,12 @@ def _static(hand: Hand, mesh: Any, opts: HandSynthesisOptions) -> _Static:
         jnp.asarray(_contact_valid(hand)),
         jnp.asarray(opts.patch_width, dtype),
         jnp.asarray(hand.contact_spheres.radius, dtype),
-        jnp.asarray(hand.body_spheres.radius, dtype),
+        jnp.asarray(shared),
+        Spheres(
+            jnp.asarray(bs.geom[rest]),
+            jnp.asarray(bs.centre[rest], dtype),
+            jnp.asarray(bs.radius[rest], dtype),
+        ),
         jnp.asarray(mesh.com, dtype),
         jnp.asarray(opts.mu, dtype),
         jnp.asarray(lam, dtype),
