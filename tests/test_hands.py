@@ -65,6 +65,60 @@ def test_kinematics_match_mujoco(allegro):
         np.testing.assert_allclose(rot, ref_rot, atol=1e-9)
 
 
+# A hinge with a reference angle and an off-origin anchor, a slide, a tilted body; the bodies of
+# "two_joints" carry two joints (MJX), those of "refs" one each (the chain).
+_SMALL = """<mujoco><worldbody><body name="palm"><geom name="palm" size="0.02"/>
+  <body name="f" pos="0.01 0.02 0.03" quat="0.9 0.1 0.3 0.2">
+    <joint name="a" axis="0 1 1" pos="0 0 0.01" range="-1 1" ref="0.2"/>
+    <geom name="tip_a" type="capsule" size="0.01 0.02" pos="0 0.01 0.04" quat="1 0.5 0 0"/>
+    <body name="g" pos="0 0 0.05"><joint name="b" type="slide" axis="1 0 1" range="0 0.03"/>
+      {}<geom name="tip_b" size="0.01"/></body>
+  </body></body></worldbody></mujoco>"""
+_SECOND = {
+    "two_joints": '<joint name="c" axis="1 0 0" pos="0.01 0 0" range="-1 1"/>',
+    "refs": '<body name="h" pos="0 0.01 0"><joint name="c" axis="1 0 0" pos="0.01 0 0"'
+    ' range="-1 1"/><geom name="tip_c" size="0.01"/></body>',
+}
+
+
+@pytest.mark.parametrize("name", ["allegro", "parallel-jaw", "two_joints", "refs"])
+def test_chain_kinematics_match_mujoco(name, tmp_path):
+    # The loop's kinematics (the chain; MJX where a body has two joints) against MuJoCo's C
+    # mj_kinematics, and the chain's gradient against MuJoCo's finite differences.
+    from jaxgws.hands.kinematics import geom_frames, hand_chain, quat_to_mat
+
+    if name in _SECOND:
+        path = tmp_path / f"{name}.xml"
+        path.write_text(_SMALL.format(_SECOND[name]))
+        hand = load(str(path), contacts=["tip_a", "tip_b"])
+    else:
+        hand = load(name)
+    assert (hand_chain(hand) is None) == (name == "two_joints")
+    rng = np.random.default_rng(1)
+    qs = rng.uniform(hand.joint_low, hand.joint_high, size=(3, len(hand.joint_low)))
+    quat = rng.normal(size=(3, 4))
+    pose = HandPose(jnp.asarray(rng.normal(size=(3, 3))), jnp.asarray(quat), jnp.asarray(qs))
+    fk = jax.jit(jax.vmap(lambda p: geom_frames(hand, p)))(pose)
+    for i in range(3):
+        ref_pos, ref_rot = _mj_geoms(hand, qs[i])
+        wrist = np.asarray(quat_to_mat(jnp.asarray(quat[i])))
+        np.testing.assert_allclose(fk.pos[i], ref_pos @ wrist.T + pose.wrist_pos[i], atol=1e-9)
+        np.testing.assert_allclose(fk.rot[i], np.einsum("ij,gjk->gik", wrist, ref_rot), atol=1e-9)
+    if name == "two_joints":
+        return
+    # Gradient: central differences of MuJoCo's positions.
+    w = rng.normal(size=fk.pos.shape[1:])
+    at = HandPose(jnp.zeros(3), jnp.eye(4)[0], jnp.asarray(qs[0]))
+    ours = jax.jit(jax.grad(lambda p: jnp.sum(w * geom_frames(hand, p).pos)))(at).joints
+    eps = 1e-6
+    fd = [
+        np.sum(w * (_mj_geoms(hand, qs[0] + d)[0] - _mj_geoms(hand, qs[0] - d)[0])) / (2 * eps)
+        for d in eps * np.eye(len(qs[0]))
+    ]
+    assert np.abs(fd).max() > 1e-3
+    np.testing.assert_allclose(ours, fd, atol=1e-7)
+
+
 def test_wrist_pose_applied(allegro):
     q = allegro.default_open
     quat = np.array([np.cos(0.4), 0.0, np.sin(0.4), 0.0])  # 0.8 rad about y

@@ -1,8 +1,12 @@
-"""Forward kinematics of a hand with MJX, the wrist pose applied to its output.
+"""Forward kinematics of a hand, the wrist pose applied to its output.
 
 ``mjx.kinematics`` gives every geom's frame in the hand root frame (the MJCF world frame) for
-given joint values; the wrist pose then maps that frame into the object frame. Everything here is
-pure JAX: ``jit``, ``vmap`` and ``grad`` through the joints and the wrist pose.
+given joint values (:func:`local_frames`); the wrist pose then maps that frame into the object
+frame. :func:`geom_frames` does the same with the hand's chain (:class:`Chain`, read once from the
+MJCF): MuJoCo's own recursion written out with rotation matrices, the bodies of one tree level at
+a time, several times cheaper than MJX's general kinematics under ``vmap`` and ``grad``; hands
+whose bodies carry more than one joint use MJX. Everything here is pure JAX: ``jit``, ``vmap`` and
+``grad`` through the joints and the wrist pose.
 """
 
 from __future__ import annotations
@@ -59,10 +63,145 @@ def local_frames(hand: Hand, joints: jax.Array) -> GeomFrames:
     return GeomFrames(data.geom_xpos.astype(joints.dtype), data.geom_xmat.astype(joints.dtype))
 
 
+class Chain(NamedTuple):
+    """A hand's kinematic tree as constants (NumPy), for :func:`chain_frames`.
+
+    Attributes:
+      levels: body ids per tree depth (depth 1 first; body 0 is the root frame).
+      parent: ``(nb,)`` parent body.
+      pos, rot: ``(nb, 3)``, ``(nb, 3, 3)`` body frame in its parent's at zero joint values.
+      joint: ``(nb,)`` the body's joint (qpos index), 0 for bodies without one.
+      hinge, slide: ``(nb,)`` 1.0 where the body's joint is a hinge / a slide, else 0.
+      qpos0: ``(nb,)`` the joint's reference value (MuJoCo turns by ``q - qpos0``).
+      anchor, axis: ``(nb, 3)`` the joint's position and unit axis in the body frame.
+      cross, cross2: ``(nb, 3, 3)`` the axis' cross-product matrix and its square (Rodrigues).
+      geom_body: ``(G,)``; geom_pos, geom_rot: ``(G, 3)``, ``(G, 3, 3)`` geom frame in its body's.
+    """
+
+    levels: tuple[tuple[int, ...], ...]
+    parent: np.ndarray
+    pos: np.ndarray
+    rot: np.ndarray
+    joint: np.ndarray
+    hinge: np.ndarray
+    slide: np.ndarray
+    qpos0: np.ndarray
+    anchor: np.ndarray
+    axis: np.ndarray
+    cross: np.ndarray
+    cross2: np.ndarray
+    geom_body: np.ndarray
+    geom_pos: np.ndarray
+    geom_rot: np.ndarray
+
+
+def _mat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices of quaternions (NumPy, float64 whatever JAX's default)."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def chain_of(model) -> Chain | None:
+    """The :class:`Chain` of an ``mujoco.MjModel``; None where a body has several joints, a
+    ball or free joint, or is a mocap body (:func:`chain_frames` covers none of them)."""
+    mujoco, _ = import_mujoco()
+    nb = model.nbody
+    if np.any(model.body_jntnum > 1) or np.any(model.body_mocapid[1:] >= 0):
+        return None
+    kinds = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+    if any(int(t) not in kinds for t in model.jnt_type):
+        return None
+    depth = np.zeros(nb, np.int64)
+    for b in range(1, nb):
+        depth[b] = depth[model.body_parentid[b]] + 1
+    has = model.body_jntnum == 1
+    jnt = np.where(has, model.body_jntadr, 0)
+    kind = np.asarray(model.jnt_type)[jnt]
+    axis = np.where(has[:, None], np.asarray(model.jnt_axis, np.float64)[jnt], 0.0)
+    axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
+    cross = np.zeros((nb, 3, 3))
+    cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = axis[:, 2], -axis[:, 1], axis[:, 0]
+    adr = np.asarray(model.jnt_qposadr)[jnt]
+    return Chain(
+        levels=tuple(tuple(np.flatnonzero(depth == d).tolist()) for d in range(1, depth.max() + 1)),
+        parent=np.asarray(model.body_parentid).copy(),
+        pos=np.asarray(model.body_pos, np.float64).copy(),
+        rot=_mat(np.asarray(model.body_quat, np.float64)),
+        joint=adr,
+        hinge=np.where(has & (kind == kinds[0]), 1.0, 0.0),
+        slide=np.where(has & (kind == kinds[1]), 1.0, 0.0),
+        qpos0=np.where(has, np.asarray(model.qpos0, np.float64)[adr], 0.0),
+        anchor=np.where(has[:, None], np.asarray(model.jnt_pos, np.float64)[jnt], 0.0),
+        axis=axis,
+        cross=cross,
+        cross2=cross @ cross,
+        geom_body=np.asarray(model.geom_bodyid).copy(),
+        geom_pos=np.asarray(model.geom_pos, np.float64).copy(),
+        geom_rot=_mat(np.asarray(model.geom_quat, np.float64)),
+    )
+
+
+def chain_frames(chain: Chain, root_pos: jax.Array, root_rot: jax.Array, joints: jax.Array):
+    """Geom frames of ONE joint vector ``(J,)`` with the root body at ``root_pos (3,)``,
+    ``root_rot (3, 3)``: MuJoCo's kinematics (body offset, then the joint's turn about its
+    anchor or its slide along its axis, by ``q - qpos0``) with rotation matrices."""
+    dtype = joints.dtype
+    pos, rot = [None] * len(chain.parent), [None] * len(chain.parent)
+    pos[0], rot[0] = root_pos, root_rot
+    for level in chain.levels:
+        ids = np.asarray(level)
+        par_pos = jnp.stack([pos[p] for p in chain.parent[ids]])
+        par_rot = jnp.stack([rot[p] for p in chain.parent[ids]])
+
+        def c(x, i=ids):  # this level's constants
+            return jnp.asarray(x[i], dtype)
+
+        r = jnp.einsum("kij,kjl->kil", par_rot, c(chain.rot))
+        p = par_pos + jnp.einsum("kij,kj->ki", par_rot, c(chain.pos))
+        q = joints[chain.joint[ids]] - c(chain.qpos0)
+        angle = c(chain.hinge) * q
+        turn = (
+            jnp.eye(3, dtype=dtype)
+            + jnp.sin(angle)[:, None, None] * c(chain.cross)
+            + (1 - jnp.cos(angle))[:, None, None] * c(chain.cross2)
+        )
+        anchor = c(chain.anchor)
+        # A turn about the anchor moves the body origin by anchor - turn @ anchor.
+        shift = anchor - jnp.einsum("kij,kj->ki", turn, anchor)
+        shift = shift + (c(chain.slide) * q)[:, None] * c(chain.axis)
+        p = p + jnp.einsum("kij,kj->ki", r, shift)
+        r = jnp.einsum("kij,kjl->kil", r, turn)
+        for n, b in enumerate(level):
+            pos[b], rot[b] = p[n], r[n]
+    bpos, brot = jnp.stack(pos)[chain.geom_body], jnp.stack(rot)[chain.geom_body]
+    gpos = bpos + jnp.einsum("gij,gj->gi", brot, jnp.asarray(chain.geom_pos, dtype))
+    return GeomFrames(gpos, jnp.einsum("gij,gjk->gik", brot, jnp.asarray(chain.geom_rot, dtype)))
+
+
+_CHAINS: dict[str, Chain | None] = {}
+
+
+def hand_chain(hand: Hand) -> Chain | None:
+    """The :class:`Chain` of ``hand`` (read once per MJCF file), None where MJX is needed."""
+    if hand.xml_path not in _CHAINS:
+        _CHAINS[hand.xml_path] = chain_of(hand.mj_model)
+    return _CHAINS[hand.xml_path]
+
+
 def geom_frames(hand: Hand, pose: HandPose) -> GeomFrames:
     """Geom frames of ONE pose (unbatched :class:`HandPose`) in the object frame."""
-    local = local_frames(hand, pose.joints)
     wrist = quat_to_mat(pose.wrist_quat)
+    chain = hand_chain(hand)
+    if chain is not None:
+        return chain_frames(chain, pose.wrist_pos, wrist, pose.joints)
+    local = local_frames(hand, pose.joints)
     pos = local.pos @ wrist.T + pose.wrist_pos
     return GeomFrames(pos, jnp.einsum("ij,gjk->gik", wrist, local.rot))
 
