@@ -210,7 +210,7 @@ def test_corners_match_the_field(mustard):
     lo, hi = mustard.trimesh.bounds
     pts = jnp.asarray(rng.uniform(lo - 0.1, hi + 0.1, (64, 3)))  # some beyond the grid
     full, one = corners(field), corners(field, channels=1)
-    assert full.table.shape == (11, 11, 11, 8, 7) and one.table.shape == (11, 11, 11, 8, 1)
+    assert full.table.shape == (11, 11, 11, 7, 8) and one.table.shape == (11, 11, 11, 1, 8)
 
     def summary(f, y):
         near = query(f, y)

@@ -123,7 +123,7 @@ class Corners(NamedTuple):
 
     Attributes:
       origin, spacing: as the :class:`Field`'s.
-      table: ``(X - 1, Y - 1, Z - 1, 8, C)``: corner ``4 i + 2 j + k`` of cell ``(x, y, z)`` is
+      table: ``(X - 1, Y - 1, Z - 1, C, 8)``: corner ``4 i + 2 j + k`` of cell ``(x, y, z)`` is
         node ``(x + i, y + j, z + k)`` of the field's table, ``C`` of its channels.
     """
 
@@ -142,7 +142,7 @@ def corners(field: Field, channels: int | None = None) -> Corners:
         for j in (0, 1)
         for k in (0, 1)
     ]
-    return Corners(field.origin, field.spacing, jnp.stack(stacked, axis=3))
+    return Corners(field.origin, field.spacing, jnp.stack(stacked, axis=-1))
 
 
 def query(field: Field | Corners, x: jax.Array) -> Nearest:
@@ -201,9 +201,16 @@ def _trilinear_corners(field: Corners, x: jax.Array) -> tuple[jax.Array, jax.Arr
     """:func:`_trilinear` of a :class:`Corners`: one gather of a cell's eight corners."""
     nodes = jnp.asarray(field.table.shape[:3]) + 1
     base, frac, extra = _cell(nodes, field.origin, field.spacing, x)
-    c = field.table[base[..., 0], base[..., 1], base[..., 2]].astype(x.dtype)  # (..., 8, C)
-    fx, fy, fz = (frac[..., i, None, None] for i in range(3))
-    c = c[..., 0::2, :] * (1 - fz) + c[..., 1::2, :] * fz  # (..., 4, C): corners (i, j)
-    c = c[..., 0::2, :] * (1 - fy) + c[..., 1::2, :] * fy  # (..., 2, C): corners i
-    c = c[..., 0, :] * (1 - fx[..., 0, :]) + c[..., 1, :] * fx[..., 0, :]
-    return c, extra
+    c = field.table[base[..., 0], base[..., 1], base[..., 2]]  # (..., C, 8)
+    fx, fy, fz = frac[..., 0], frac[..., 1], frac[..., 2]
+    if c.shape[-2] == 1:  # one channel: nested lerps (faster than the weights' product here)
+        c = c[..., 0, :]
+        c = c[..., 0::2] * (1 - fz[..., None]) + c[..., 1::2] * fz[..., None]  # corners (i, j)
+        c = c[..., 0::2] * (1 - fy[..., None]) + c[..., 1::2] * fy[..., None]  # corners i
+        return (c[..., 0] * (1 - fx) + c[..., 1] * fx)[..., None], extra
+    # Several channels: the eight corner weights, then one contraction per point.
+    wx, wy, wz = (jnp.stack([1 - f, f], axis=-1) for f in (fx, fy, fz))
+    w = (wx[..., :, None, None] * wy[..., None, :, None] * wz[..., None, None, :]).reshape(
+        frac.shape[:-1] + (8,)
+    )
+    return jnp.einsum("...k,...ck->...c", w, c), extra
