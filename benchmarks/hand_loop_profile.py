@@ -5,9 +5,9 @@ piece of the loop's step jitted on its own, vmapped over the hands, with its gra
 step differentiates it (``value_and_grad`` of a fixed random weighting of its outputs), timed
 after compilation as the median CPU time (``time.process_time``: both cores summed) of
 ``--repeat`` calls, per hand and step. Then the whole compiled loop (``lax.scan`` of ``steps``)
-per hand-step, for the frictionless and the exact-Q energy. Pieces: MJX kinematics + wrist pose;
-the contact spheres' field query (7 channels); the penetration term over all covering spheres
-(distance channel); the patch centres; the whole energy of the frictionless and exact phases; the
+per hand-step, for the frictionless and the exact-Q energy. Pieces: the kinematics + wrist pose;
+the contact spheres' field query (7 channels; their penetration reuses its distances); the
+penetration term over the other covering spheres (distance channel); the patch centres; the whole energy of the frictionless and exact phases; the
 exact solves (one call for all hands: ``exact_every`` steps share one); the Adam update.
 Writes ``benchmarks/results/hand_loop_profile.md``.
 Run: ``python benchmarks/hand_loop_profile.py [--hands allegro parallel-jaw]``.
@@ -33,7 +33,7 @@ from jaxgws.hands import HandSynthesisOptions, load  # noqa: E402
 from jaxgws.hands import loop as L  # noqa: E402
 from jaxgws.hands.energy import EXACT_Q, FRICTIONLESS  # noqa: E402
 from jaxgws.hands.field import query, query_distance  # noqa: E402
-from jaxgws.hands.kinematics import body_spheres, contact_spheres, geom_frames  # noqa: E402
+from jaxgws.hands.kinematics import contact_spheres, geom_frames, sphere_centres  # noqa: E402
 
 
 def cpu_ms(fn, *args, repeat: int) -> float:
@@ -47,40 +47,44 @@ def cpu_ms(fn, *args, repeat: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def _weighted(tree, key):
-    """A scalar of every leaf of ``tree`` with fixed random weights (a stand-in cotangent)."""
+def _weights(tree, key):
+    """Fixed random weights shaped like ``tree``'s leaves (a stand-in cotangent)."""
     leaves = jax.tree_util.tree_leaves(tree)
     keys = jax.random.split(key, len(leaves))
-    return sum(
-        jnp.sum(jax.random.normal(k, x.shape, x.dtype) * x)
-        for k, x in zip(keys, leaves, strict=True)
-    )
+    return [jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves, strict=True)]
 
 
 def pieces(hand, mesh, opts: HandSynthesisOptions, count: int, seed: int):
     """``{piece: jitted function, args}`` of one step's parts over ``count`` hands."""
     field = L._field_cached(mesh, int(opts.nodes))
+    grids = L._grids(field)  # as the loop's run builds them
     st = L._static(hand, mesh, opts)
     prm = L._params(L.initial_poses(hand, mesh, count, seed, opts.init_depth), hand)
     key = jax.random.PRNGKey(0)
     frames = jax.vmap(lambda p: geom_frames(hand, L._pose(p, st)))(prm)
     cs = jax.vmap(lambda f: contact_spheres(hand, f))(frames)
-    bs = jax.vmap(lambda f: body_spheres(hand, f))(frames)
+    rest = jax.vmap(lambda f: sphere_centres(f, st.rest))(frames)
 
-    def grad_of(f):
-        return jax.jit(jax.value_and_grad(lambda x: _weighted(f(x), key)))
+    def grad_of(f, x):
+        w = _weights(f(x), key)  # computed once: constants of the timed program
+
+        def scalar(y):
+            leaves = jax.tree_util.tree_leaves(f(y))
+            return sum(jnp.sum(a * b) for a, b in zip(w, leaves, strict=True))
+
+        return jax.jit(jax.value_and_grad(scalar)), (x,)
 
     def fk(p):
         return jax.vmap(lambda q: geom_frames(hand, L._pose(q, st)))(p)
 
     def contact_query(x):
-        near = query(field, x)
+        near = query(grids.full, x)
         return near.distance, near.point, near.normal
 
-    def penetration(x):
-        return jnp.sum(jnp.maximum(st.body_radius - query_distance(field, x), 0.0))
+    def penetration(x):  # the body spheres besides the contact spheres (queried above)
+        return jnp.sum(jnp.maximum(st.rest.radius - query_distance(grids.distance, x), 0.0))
 
-    near = query(field, cs)
+    near = query(grids.full, cs)
     gaps = (near.distance - st.contact_radius)[:, st.contact_index]
 
     def patch(pts):
@@ -93,7 +97,7 @@ def pieces(hand, mesh, opts: HandSynthesisOptions, count: int, seed: int):
         )
 
     grow = jnp.asarray(1.0)
-    u = L._directions(prm, hand, field, st)
+    u = L._directions(prm, hand, grids, st)
 
     def energy_frictionless(p):
         return jnp.sum(
@@ -113,12 +117,12 @@ def pieces(hand, mesh, opts: HandSynthesisOptions, count: int, seed: int):
         updates, s = optimizer.update(g, s, p)
         return optax.apply_updates(p, updates), s
 
-    directions = jax.jit(lambda p: L._directions(p, hand, field, st))
+    directions = jax.jit(lambda p: L._directions(p, hand, grids, st))
     return {
-        "kinematics + wrist (MJX)": (grad_of(fk), (prm,)),
-        "contact spheres' field query": (grad_of(contact_query), (cs,)),
-        "penetration, all covering spheres": (grad_of(penetration), (bs,)),
-        "patch centres": (grad_of(patch), (near.point,)),
+        "kinematics + wrist": grad_of(fk, prm),
+        "contact spheres' field query": grad_of(contact_query, cs),
+        "penetration, the other covering spheres": grad_of(penetration, rest),
+        "patch centres": grad_of(patch, near.point),
         "energy, frictionless phase (all of the above)": (
             jax.jit(jax.value_and_grad(energy_frictionless)),
             (prm,),
