@@ -7,8 +7,9 @@ after compilation as the median CPU time (``time.process_time``: both cores summ
 ``--repeat`` calls, per hand and step. Then the whole compiled loop (``lax.scan`` of ``steps``)
 per hand-step, for the frictionless and the exact-Q energy. Pieces: the kinematics + wrist pose;
 the contact spheres' field query (7 channels; their penetration reuses its distances); the
-penetration term over the other covering spheres (distance channel); the patch centres; the whole energy of the frictionless and exact phases; the
-exact solves (one call for all hands: ``exact_every`` steps share one); the Adam update.
+penetration term over the other covering spheres (distance channel); the patch centres; the
+whole energy of the frictionless and exact phases; one exact solve (all hands at once; the
+exact phase runs one per ``exact_every`` steps); the Adam update.
 Writes ``benchmarks/results/hand_loop_profile.md``.
 Run: ``python benchmarks/hand_loop_profile.py [--hands allegro parallel-jaw]``.
 """
