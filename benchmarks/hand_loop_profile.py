@@ -66,48 +66,47 @@ def pieces(hand, mesh, opts: HandSynthesisOptions, count: int, seed: int):
     cs = jax.vmap(lambda f: contact_spheres(hand, f))(frames)
     rest = jax.vmap(lambda f: sphere_centres(f, st.rest))(frames)
 
+    # The grids and hand arrays are arguments, not closed-over constants, as in the loop.
     def grad_of(f, x):
-        w = _weights(f(x), key)  # computed once: constants of the timed program
+        w = _weights(f(x, grids, st), key)  # computed once: constants of the timed program
 
-        def scalar(y):
-            leaves = jax.tree_util.tree_leaves(f(y))
+        def scalar(y, g, s):
+            leaves = jax.tree_util.tree_leaves(f(y, g, s))
             return sum(jnp.sum(a * b) for a, b in zip(w, leaves, strict=True))
 
-        return jax.jit(jax.value_and_grad(scalar)), (x,)
+        return jax.jit(jax.value_and_grad(scalar)), (x, grids, st)
 
-    def fk(p):
-        return jax.vmap(lambda q: geom_frames(hand, L._pose(q, st)))(p)
+    def fk(p, g, s):
+        return jax.vmap(lambda q: geom_frames(hand, L._pose(q, s)))(p)
 
-    def contact_query(x):
-        near = query(grids.full, x)
+    def contact_query(x, g, s):
+        near = query(g.full, x)
         return near.distance, near.point, near.normal
 
-    def penetration(x):  # the body spheres besides the contact spheres (queried above)
-        return jnp.sum(jnp.maximum(st.rest.radius - query_distance(grids.distance, x), 0.0))
+    def penetration(x, g, s):  # the body spheres besides the contact spheres (queried above)
+        return jnp.sum(jnp.maximum(s.rest.radius - query_distance(g.distance, x), 0.0))
 
     near = query(grids.full, cs)
     gaps = (near.distance - st.contact_radius)[:, st.contact_index]
 
-    def patch(pts):
+    def patch(pts, g, s):
         return L.patch_centres(
-            pts[:, st.contact_index],
-            near.normal[:, st.contact_index],
+            pts[:, s.contact_index],
+            near.normal[:, s.contact_index],
             gaps,
-            st.contact_valid,
-            st.patch_width,
+            s.contact_valid,
+            s.patch_width,
         )
 
     grow = jnp.asarray(1.0)
     u = L._directions(prm, hand, grids, st)
 
-    def energy_frictionless(p):
-        return jnp.sum(
-            jax.vmap(lambda q: L._energy_frictionless(q, grow, hand, field, st, opts))(p)[0]
-        )
+    def energy_frictionless(p, g, s):
+        return jnp.sum(jax.vmap(lambda q: L._energy_frictionless(q, grow, hand, g, s, opts))(p)[0])
 
-    def energy_exact(p):
+    def energy_exact(p, g, s):
         return jnp.sum(
-            jax.vmap(lambda q, v: L._energy_exact(q, v, grow, hand, field, st, opts))(p, u)[0]
+            jax.vmap(lambda q, v: L._energy_exact(q, v, grow, hand, g, s, opts))(p, u)[0]
         )
 
     optimizer = optax.adam(optax.cosine_decay_schedule(opts.lr, opts.steps, alpha=0.2))
@@ -118,7 +117,7 @@ def pieces(hand, mesh, opts: HandSynthesisOptions, count: int, seed: int):
         updates, s = optimizer.update(g, s, p)
         return optax.apply_updates(p, updates), s
 
-    directions = jax.jit(lambda p: L._directions(p, hand, grids, st))
+    directions = jax.jit(lambda p, g, s: L._directions(p, hand, g, s))
     return {
         "kinematics + wrist": grad_of(fk, prm),
         "contact spheres' field query": grad_of(contact_query, cs),
@@ -126,11 +125,14 @@ def pieces(hand, mesh, opts: HandSynthesisOptions, count: int, seed: int):
         "patch centres": grad_of(patch, near.point),
         "energy, frictionless phase (all of the above)": (
             jax.jit(jax.value_and_grad(energy_frictionless)),
-            (prm,),
+            (prm, grids, st),
         ),
-        "energy, exact phase (+ envelope)": (jax.jit(jax.value_and_grad(energy_exact)), (prm,)),
+        "energy, exact phase (+ envelope)": (
+            jax.jit(jax.value_and_grad(energy_exact)),
+            (prm, grids, st),
+        ),
         "Adam update": (adam, (prm, opt_state, prm)),
-        "one exact solve (all hands)": (directions, (prm,)),
+        "one exact solve (all hands)": (directions, (prm, grids, st)),
     }, (field, st, prm)
 
 
@@ -168,7 +170,7 @@ def main() -> None:
                 ms = whole_loop(hand, mesh, opts, energy, inputs, args.loop_repeat)
                 key = f"whole loop, {energy.name} (per hand-step)"
                 rows[name][key] = ms / count / opts.steps
-                print(f"{name:13s} {key:48s} {1e6 * ms / count / opts.steps:9.2f} us", flush=True)
+                print(f"{name:13s} {key:48s} {1e3 * ms / count / opts.steps:9.2f} us", flush=True)
     lines = [
         "# One step of the hand loop, piece by piece",
         "",
