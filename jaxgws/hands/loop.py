@@ -19,7 +19,7 @@ direction and its approach axis pointing in. One jitted ``lax.scan`` then minimi
 
 Joints are ``low + (high - low) * sigmoid(theta)`` (always within their ranges), the wrist
 rotation a free quaternion normalised in the kinematics. Gradients flow from ``S`` through the
-contacts and MJX kinematics to the wrist pose and the joints. At the end every hand is re-scored
+contacts and the kinematics to the wrist pose and the joints. At the end every hand is re-scored
 exactly: nearest points by exact point-triangle queries, Q by :func:`jaxgws.ferrari_canny`,
 and the best of each ``starts`` consecutive hands by :func:`rank_key` is returned.
 """
