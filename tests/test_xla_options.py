@@ -9,7 +9,7 @@ from jaxgws.solver import SolverOptions
 from jaxgws.solver.descent import descend_steps, exact_value
 from jaxgws.solver.norms import HARD, LINF
 from jaxgws.solver.numerics import torque_preconditioner as _precondition
-from jaxgws.solver.per_grasp import pick_candidates
+from jaxgws.solver.per_grasp import grasp_matrices, pick_candidates
 from jaxgws.solver.polish import polish_certified
 from jaxgws.solver.program import _seed_chunk
 from jaxgws.solver.support import contact_matrices, lever_arms
@@ -34,7 +34,8 @@ def test_options_do_not_change_results():
     grasp = make_grasp(d["contacts"][:8], d["normals"][:8], d["com"], mu=0.3).flatten()
     grasp = jax.tree_util.tree_map(np.asarray, grasp)
     options = SolverOptions()
-    plain, tuned = _both(lambda g: _seed_chunk(g, LINF, HARD, options))
+    matrices = jax.vmap(lambda g: grasp_matrices(g, HARD))
+    plain, tuned = _both(lambda g: _seed_chunk(matrices(g), LINF, options))
     seeds, _, value, starts, _ = plain(grasp)
     np.testing.assert_allclose(tuned(grasp)[2], value, rtol=1e-12)
     rows = np.repeat(np.arange(8), starts.shape[1])

@@ -61,9 +61,12 @@ def _lowest(values: jax.Array, k: int) -> jax.Array:
         # argmin as two plain reductions: XLA's CPU code for the variadic (value, index) reduce
         # of argmin is several times slower.
         i = jnp.min(jnp.where(values == jnp.min(values), index, values.shape[0]))
-        # inf is above ``big``: never picked again while others remain
-        return values.at[i].set(jnp.inf), picked.at[j].set(i)
+        # inf is above ``big``: never picked again while others remain. Selects, not scatters:
+        # a scatter at a per-grasp index becomes a loop over the batch of its own under vmap.
+        values = jnp.where(index == i, jnp.inf, values)
+        return values, jnp.where(slots == j, i, picked)
 
+    slots = jnp.arange(k)
     return jax.lax.fori_loop(0, k, pick, (values, jnp.zeros(k, index.dtype)))[1]
 
 
@@ -81,6 +84,27 @@ def screws_per_contact(n: int, options: SolverOptions) -> int:
     return max(options.screw_starts, -(-missing // max(n, 1)))
 
 
+class Matrices(NamedTuple):
+    """What every stage reads of ONE grasp, built once (:func:`grasp_matrices`).
+
+    Attributes:
+      arms: ``(n, 3)`` scaled lever arms; c: ``(n, 6)``, B: ``(n, m, 6)``: the contact matrices
+        (:func:`contact_matrices`); scale: ``(6,)`` the descent's torque preconditioner.
+    """
+
+    arms: jax.Array
+    c: jax.Array
+    B: jax.Array
+    scale: jax.Array
+
+
+def grasp_matrices(grasp: Grasp, model: ContactModel) -> Matrices:
+    """The :class:`Matrices` of ONE grasp."""
+    arms = lever_arms(grasp)
+    c, B = contact_matrices(grasp, model)
+    return Matrices(arms, c, B, torque_preconditioner(arms))
+
+
 def seed_directions(
     grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions
 ) -> jax.Array:
@@ -88,8 +112,12 @@ def seed_directions(
 
     ``k = n (n - 1) + n * m + random_starts``, ``m`` from :func:`screws_per_contact`.
     """
-    c, B = contact_matrices(grasp, model)
-    arms = lever_arms(grasp)
+    return seeds_from(grasp_matrices(grasp, model), norm, options)
+
+
+def seeds_from(matrices: Matrices, norm: Norm, options: SolverOptions) -> jax.Array:
+    """:func:`seed_directions` from the grasp's :class:`Matrices`."""
+    arms, c, B = matrices.arms, matrices.c, matrices.B
     randoms = random_directions(options.random_directions, c.dtype)
     axes = lattice_axes(options.screw_axes, c.dtype)
     rows, n = jnp.concatenate([c, B.reshape(-1, 6)]), c.shape[0]
@@ -248,8 +276,14 @@ def pick_candidates(
 ) -> jax.Array:
     """The directions to polish ``(p, 6)``, the best first, among ``seeds`` ``(k, 6)`` and the
     descended ``y`` ``(S, 6)`` (preconditioned; a non-finite row is a dropped start)."""
-    c, B = contact_matrices(grasp, model)
-    scale = torque_preconditioner(lever_arms(grasp))
+    return candidates_from(grasp_matrices(grasp, model), seeds, y, norm, options)
+
+
+def candidates_from(
+    matrices: Matrices, seeds: jax.Array, y: jax.Array, norm: Norm, options: SolverOptions
+) -> jax.Array:
+    """:func:`pick_candidates` from the grasp's :class:`Matrices`."""
+    c, B, scale = matrices.c, matrices.B, matrices.scale
     kept = jnp.all(jnp.isfinite(y), axis=-1, keepdims=True)
     found = jnp.concatenate([seeds, jnp.where(kept, unit(scale * y), jnp.nan)])
     return _best(found, c, B, norm, options.polish_candidates)

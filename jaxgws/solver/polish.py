@@ -149,27 +149,32 @@ def _newton_residual(u0, c, B, norm, threshold, iterations, local):
 
     value = norm.combine(matrix_values(u0, c, B))
     z = jnp.concatenate([u0, value[None], jnp.zeros(n * (m + 1), u0.dtype)])
-    # The system is linear in (Q, multipliers) for a fixed u: start from their least-squares values.
-    jac = _jacobian(z, c, B, states, norm)
-    z = z.at[6:].add(-_least_squares(jac[:, 6:], residual(z)))
     damping = jnp.asarray(_DAMPING, u0.dtype)
+    fixed_u = jnp.arange(z.shape[0]) < 6
 
-    def step(carry, _):
+    def step(carry, first):
         z, r = carry
+        jac = _jacobian(z, c, B, states, norm)
+        # The system is linear in (Q, multipliers) for a fixed u: the first step takes their
+        # least-squares values, the same solve with the columns of u zeroed (their unknowns then
+        # come out 0), so that one solve is compiled, not two.
+        jac = jnp.where(first & fixed_u[None, :], 0.0, jac)
         # Least squares rather than a plain solve: tied duplicates (equal contacts) make the
         # system singular.
-        dz = _least_squares(_jacobian(z, c, B, states, norm), r)
-        dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
+        dz = _least_squares(jac, r)
+        dz = jnp.where(first | jnp.all(jnp.isfinite(dz)), dz, 0.0)
         # Keep each step local: the states are only valid near u0.
         dz = dz * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dz[:6]), 1e-300))
         trial = z[None] - damping[:, None] * dz[None]
         residuals = jax.vmap(residual)(trial)
         size = jnp.linalg.norm(residuals, axis=1)
-        best = jnp.argmin(size)
-        better = size[best] < jnp.linalg.norm(r)
+        # The first step is taken whole (damping 1), the others only where they lower the residual.
+        best = jnp.where(first, 0, jnp.argmin(size))
+        better = first | (size[best] < jnp.linalg.norm(r))
         return (jnp.where(better, trial[best], z), jnp.where(better, residuals[best], r)), None
 
-    (z, r), _ = jax.lax.scan(step, (z, residual(z)), None, length=iterations)
+    firsts = jnp.arange(iterations + 1) == 0
+    (z, r), _ = jax.lax.scan(step, (z, residual(z)), firsts)
     return z, states, r
 
 

@@ -23,20 +23,22 @@ import numpy as np
 from jaxgws.grasp import Grasp
 from jaxgws.solver.descent import descend_steps, exact_value
 from jaxgws.solver.norms import ContactModel, Norm
-from jaxgws.solver.numerics import torque_preconditioner, unit
+from jaxgws.solver.numerics import unit
 from jaxgws.solver.options import SolverOptions
 from jaxgws.solver.per_grasp import (
+    Matrices,
     _above_rounding,
     _finish_one,
     _start_order,
     _value_or_inf,
     below_coarse,
+    candidates_from,
     escalates,
     escalation_count,
     escalation_order,
-    pick_candidates,
+    grasp_matrices,
     polish_schedule,
-    seed_directions,
+    seeds_from,
     start_levels,
 )
 from jaxgws.solver.polish import polish_certified
@@ -51,7 +53,7 @@ from jaxgws.solver.rows import (
     _pow2,
     _take,
 )
-from jaxgws.solver.support import contact_matrices, lever_arms, matrix_values
+from jaxgws.solver.support import matrix_values
 from jaxgws.solver.xla_options import options_for
 
 
@@ -86,15 +88,15 @@ class _Descents(NamedTuple):
     kept: jax.Array
 
 
-def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOptions) -> _Seeded:
+def _seed_chunk(matrices: Matrices, norm: Norm, options: SolverOptions) -> _Seeded:
     """Seeds ``(b, k, 6)``, the best one ``(b, 6)`` and its exact value ``(b,)``, and the descents'
-    starts ``(b, S, 6)`` (preconditioned)."""
+    starts ``(b, S, 6)`` (preconditioned), from the :class:`Matrices` of ``b`` grasps."""
 
-    def one(g: Grasp):
-        seeds = seed_directions(g, norm, model, options)
-        c, B = contact_matrices(g, model)
+    def one(m: Matrices):
+        seeds = seeds_from(m, norm, options)
+        c, B = m.c, m.B
         values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
-        y = unit(seeds / torque_preconditioner(lever_arms(g)))
+        y = unit(seeds / m.scale)
         order = _start_order(values, options, y)  # its first is the best seed
         more = escalation_order(values, order, options)
         pad = jnp.broadcast_to(order[:1], (order.shape[0] - more.shape[0],))
@@ -104,7 +106,7 @@ def _seed_chunk(grasp: Grasp, norm: Norm, model: ContactModel, options: SolverOp
         value = _above_rounding(norm.combine(matrix_values(best, c, B)), best, c, B)
         return _Seeded(seeds, best, value, y[order], y[more])
 
-    return jax.vmap(one)(grasp)
+    return jax.vmap(one)(matrices)
 
 
 def merge_starts(y: jax.Array, kept: jax.Array, distance: float) -> jax.Array:
@@ -135,7 +137,7 @@ def _merge_open(y: jax.Array, kept: jax.Array, merging: jax.Array, options) -> j
     return _over_open(index, count, chunk, run, kept)
 
 
-def _escalating(grasp: Grasp, y: jax.Array, open_: jax.Array, norm, model, options):
+def _escalating(matrices: Matrices, y: jax.Array, open_: jax.Array, norm: Norm, options):
     """Whether each grasp's descended ``y`` ``(b, S, 6)`` :func:`escalates` and whether it ends
     :func:`below_coarse` (both ``(b,)``), on the ``open_`` grasps, in chunks; the others are
     False."""
@@ -143,15 +145,13 @@ def _escalating(grasp: Grasp, y: jax.Array, open_: jax.Array, norm, model, optio
     index, count = _compact(open_, chunk)
 
     def run(rows, part):
-        def one(g: Grasp, y: jax.Array) -> jax.Array:
-            c, B = contact_matrices(g, model)
-            scale = torque_preconditioner(lever_arms(g))
+        def one(m: Matrices, y: jax.Array) -> tuple[jax.Array, jax.Array]:
             return (
-                escalates(y, c, B, scale, norm, options),
-                below_coarse(y, c, B, scale, norm, options),
+                escalates(y, m.c, m.B, m.scale, norm, options),
+                below_coarse(y, m.c, m.B, m.scale, norm, options),
             )
 
-        return jax.vmap(one)(*_take((grasp, y), rows))
+        return jax.vmap(one)(*_take((matrices, y), rows))
 
     none = jnp.zeros(y.shape[0], bool)
     return _over_open(index, count, chunk, run, (none, none))
@@ -175,12 +175,7 @@ def _pieces(options: SolverOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def _descend_open(
-    grasp: Grasp,
-    seeded: _Seeded,
-    open_: jax.Array,
-    norm: Norm,
-    model: ContactModel,
-    options: SolverOptions,
+    matrices: Matrices, seeded: _Seeded, open_: jax.Array, norm: Norm, options: SolverOptions
 ):
     """The descended starts ``(b, R S, 6)`` of the open grasps (NaN rows: merged starts and those
     of rounds a grasp skips), ``R``: 1, or 2 with escalation.
@@ -202,14 +197,13 @@ def _descend_open(
         index, rows_kept = _compact(state.kept.reshape(-1), chunk)
 
         def run(rows, part):
-            def one(g: Grasp, y: jax.Array, level: jax.Array):
-                c, B = contact_matrices(g, model)
-                scale = torque_preconditioner(lever_arms(g))
+            def one(c: jax.Array, B: jax.Array, scale: jax.Array, y, level):
                 return descend_steps(
                     y, level, c, B, scale, norm, options.descent, first, steps, coarse
                 )
 
-            return jax.vmap(one)(_take(grasp, rows // count), *part)
+            m = _take(matrices, rows // count)
+            return jax.vmap(one)(m.c, m.B, m.scale, *part)
 
         flat = (state.y.reshape(-1, 6), state.level.reshape(-1))
         y, level = _over_open(index, rows_kept, chunk, run, flat)
@@ -234,7 +228,7 @@ def _descend_open(
         start = jnp.where(first | again[:, None, None], y0, seeded.more)
         level = jnp.where(first | again[:, None], levels, 0.0)
         y = descents(_Descents(start, level, kept), coarse=first)
-        basins, fine = _escalating(grasp, y, open_ & first, norm, model, options)
+        basins, fine = _escalating(matrices, y, open_ & first, norm, options)
         return found.at[r].set(y), (basins[:, None] & second) | fine[:, None], fine
 
     # One loop over the two rounds, so that the descent's pieces are compiled once.
@@ -259,7 +253,7 @@ class _PolishState(NamedTuple):
     pending: jax.Array
 
 
-def _polish_open(grasp, polish_from, value, open_, norm: Norm, model: ContactModel, options):
+def _polish_open(matrices: Matrices, polish_from, value, open_, norm: Norm, options):
     """The best direction ``(b, 6)`` of every open grasp, polishing only while it pays.
 
     The best descent result is polished with each threshold in turn until a polish lands on a KKT
@@ -277,17 +271,16 @@ def _polish_open(grasp, polish_from, value, open_, norm: Norm, model: ContactMod
         index, pending = _compact(state.pending, chunk)
 
         def run(rows, part: _PolishState) -> _PolishState:
-            g, from_ = _take((grasp, polish_from), rows)
+            m, from_ = _take((matrices, polish_from), rows)
             u0 = schedule.start(k, from_, part.best, part.last)
 
-            def one(g: Grasp, u0: jax.Array):
-                c, B = contact_matrices(g, model)
+            def one(c: jax.Array, B: jax.Array, u0: jax.Array):
                 u, kkt = polish_certified(
                     u0, c, B, norm, threshold[k], options.polish_iterations, local[k]
                 )
                 return u, _value_or_inf(u, c, B, norm), kkt
 
-            u, v, kkt = jax.vmap(one)(g, u0)
+            u, v, kkt = jax.vmap(one)(m.c, m.B, u0)
             better = v < part.value
             return _PolishState(
                 jnp.where(better[:, None], u, part.best),
@@ -306,39 +299,45 @@ def _polish_open(grasp, polish_from, value, open_, norm: Norm, model: ContactMod
 def _solve_rows(
     grasp: Grasp, valid: jax.Array, norm: Norm, model: ContactModel, options: SolverOptions
 ):
-    """The solver's unit direction ``(b, 6)`` for the grasps of one device (``valid`` ``(b,)``:
-    the rows that are grasps rather than padding), as one program.
+    """The solver's unit direction ``(b, 6)`` and its value ``(b,)`` (0 at rounding level) for the
+    grasps of one device (``valid`` ``(b,)``: the rows that are grasps rather than padding), as
+    one program.
 
     The seeds are scored on every row; the grasps where a seed certifies Q = 0 (most sampled
     candidates that are not force closure) and the padding skip the rest: the descent, the
     candidates and the polish run over fixed chunks of the rows still open, gathered in order, and
-    stop after them.
+    stop after them. Every stage reads the grasps' :class:`Matrices`, built once.
     """
     b = grasp.mu.shape[0]
-    static = (norm, model, options)
-    seeded = _in_chunks(lambda g: _seed_chunk(g, *static), grasp, _chunk(b, SEED_CHUNK))
+    matrices = jax.vmap(lambda g: grasp_matrices(g, model))(grasp)
+    seed = functools.partial(_seed_chunk, norm=norm, options=options)
+    seeded = _in_chunks(seed, matrices, _chunk(b, SEED_CHUNK))
     seeds, best, value = seeded.seeds, seeded.best, seeded.value
     open_ = valid & ~(value <= options.force_closure_tol)
-    found = _descend_open(grasp, seeded, open_, *static)
+    found = _descend_open(matrices, seeded, open_, norm, options)
 
     chunk = _chunk(b, REFINE_CHUNK)
     index, count = _compact(open_, chunk)
 
     def candidates(rows, part):
-        def one(g: Grasp, s: jax.Array, y: jax.Array):
-            polish_from = pick_candidates(g, s, y, *static)
-            c, B = contact_matrices(g, model)
-            return polish_from, _value_or_inf(polish_from[0], c, B, norm)
+        def one(m: Matrices, s: jax.Array, y: jax.Array):
+            polish_from = candidates_from(m, s, y, norm, options)
+            return polish_from, _value_or_inf(polish_from[0], m.c, m.B, norm)
 
-        return jax.vmap(one)(*_take((grasp, seeds, found), rows))
+        return jax.vmap(one)(*_take((matrices, seeds, found), rows))
 
     count_p = options.polish_candidates
     polish_from = jnp.broadcast_to(
         best[:, None], (b, min(count_p, seeds.shape[1] + found.shape[1]), 6)
     )
     polish_from, start_value = _over_open(index, count, chunk, candidates, (polish_from, value))
-    polished = _polish_open(grasp, polish_from, start_value, open_, *static)
-    return jnp.where(open_[:, None], polished, best)
+    polished = _polish_open(matrices, polish_from, start_value, open_, norm, options)
+    u = jnp.where(open_[:, None], polished, best)
+
+    def value_at(u: jax.Array, m: Matrices) -> jax.Array:
+        return _above_rounding(norm.combine(matrix_values(u, m.c, m.B)), u, m.c, m.B)
+
+    return u, jax.vmap(value_at)(u, matrices)
 
 
 def _layout(count: int, share: int, parts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -359,8 +358,9 @@ def _layout(count: int, share: int, parts: int) -> tuple[np.ndarray, np.ndarray,
 def _on_devices(
     grasp: Grasp, valid: jax.Array, norm: Norm, model: ContactModel, options, devices: tuple
 ):
-    """:func:`_solve_rows` on every device's share of the rows (``shard_map`` over a 1-D mesh of
-    ``devices``, no collective), or on the rows as they are for one device."""
+    """:func:`_solve_rows` (direction and value) on every device's share of the rows
+    (``shard_map`` over a 1-D mesh of ``devices``, no collective), or on the rows as they are for
+    one device."""
     static = (norm, model, options)
     if len(devices) == 1:
         return _solve_rows(grasp, valid, *static)
@@ -425,7 +425,7 @@ def _directions_inlined(
     # The barrier keeps the caller's operations on the inputs out of the solver's fusions and
     # the padding mask from being folded in, so that the program computes what it does eagerly.
     solve, valid = jax.lax.optimization_barrier((solve, jnp.asarray(valid)))
-    u = _inlined(solve, valid, norm, model, options, devices)
+    u = _inlined(solve, valid, norm, model, options, devices)[0]
     return u if held is None else u[held]
 
 
@@ -443,12 +443,7 @@ class _Engine:
         self.executables: dict = {}
 
         def program(valid: jax.Array, *leaves: jax.Array):
-            grasp = Grasp(*leaves)
-            u = _on_devices(grasp, valid, norm, model, options, devices)
-            c, B = jax.vmap(lambda g: contact_matrices(g, model))(grasp)
-            q = jax.vmap(
-                lambda u, c, B: _above_rounding(norm.combine(matrix_values(u, c, B)), u, c, B)
-            )(u, c, B)
+            u, q = _on_devices(Grasp(*leaves), valid, norm, model, options, devices)
             closure = q > options.force_closure_tol
             return jnp.where(closure, q, 0.0), u, closure
 
