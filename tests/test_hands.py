@@ -65,9 +65,14 @@ def test_kinematics_match_mujoco(allegro):
         np.testing.assert_allclose(rot, ref_rot, atol=1e-9)
 
 
-# A hinge with a reference angle and an off-origin anchor, a slide, a tilted body; the bodies of
-# "two_joints" carry two joints (MJX), those of "refs" one each (the chain).
-_SMALL = """<mujoco><worldbody><body name="palm"><geom name="palm" size="0.02"/>
+# A hinge with a reference angle and an off-origin anchor, a slide, a tilted body, a geom on the
+# world body and a body without a joint; the bodies of "two_joints" carry two joints (MJX),
+# those of "refs" one each (the chain).
+_SMALL = """<mujoco><worldbody>
+  <geom name="mount" type="box" size="0.01 0.01 0.01" pos="0.05 0 -0.02" quat="0.7 0.2 0.7 0"/>
+  <body name="palm"><geom name="palm" size="0.02"/>
+  <body name="fixed" pos="0.01 -0.02 0.01" euler="10 20 30"><geom name="knuckle" size="0.005"
+    type="capsule" fromto="0 0 0 0.01 0.01 0"/></body>
   <body name="f" pos="0.01 0.02 0.03" quat="0.9 0.1 0.3 0.2">
     <joint name="a" axis="0 1 1" pos="0 0 0.01" range="-1 1" ref="0.2"/>
     <geom name="tip_a" type="capsule" size="0.01 0.02" pos="0 0.01 0.04" quat="1 0.5 0 0"/>
@@ -79,6 +84,24 @@ _SECOND = {
     "refs": '<body name="h" pos="0 0.01 0"><joint name="c" axis="1 0 0" pos="0.01 0 0"'
     ' range="-1 1"/><geom name="tip_c" size="0.01"/></body>',
 }
+
+
+def test_chain_follows_the_model_not_its_path(tmp_path):
+    # A file rewritten at the same path and loaded again gets its own kinematics.
+    from jaxgws.hands.kinematics import geom_frames
+
+    path, tips = tmp_path / "h.xml", []
+    for z in (0.05, 0.10):
+        xml = _SMALL.format("").replace('name="g" pos="0 0 0.05"', f'name="g" pos="0 0 {z}"')
+        path.write_text(xml)
+        hand = load(str(path), contacts=["tip_a", "tip_b"])
+        pose = HandPose(
+            jnp.zeros(3), jnp.asarray([1.0, 0.0, 0.0, 0.0]), jnp.asarray(hand.joint_low)
+        )
+        ref_pos, _ = _mj_geoms(hand, np.asarray(hand.joint_low))
+        np.testing.assert_allclose(np.asarray(geom_frames(hand, pose).pos), ref_pos, atol=1e-9)
+        tips.append(ref_pos)
+    assert np.max(np.linalg.norm(tips[1] - tips[0], axis=1)) > 0.049  # the 5 cm move
 
 
 @pytest.mark.parametrize("name", ["allegro", "parallel-jaw", "two_joints", "refs"])
@@ -226,20 +249,28 @@ def test_corners_match_the_field(mustard):
 
 
 @pytest.mark.parametrize("name", ["allegro", "parallel-jaw"])
-def test_penetration_spheres_are_the_body_spheres(name):
-    # The loop queries a contact sphere once: its body-sphere twin is dropped, none else.
+def test_loop_penetrations_are_the_body_spheres(name, mustard):
+    # The loop queries a contact sphere once (its body-sphere twin dropped): its penetrations
+    # are those of every body sphere queried alone, in another order.
+    from jaxgws.hands.field import query_distance
+    from jaxgws.hands.kinematics import body_spheres, geom_frames
+
     hand = load(name)
-    shared, rest = L._shared_spheres(hand)
-    cs, bs = hand.contact_spheres, hand.body_spheres
-    merged = np.concatenate(
-        [
-            np.column_stack([np.asarray(hand.contact_geoms)[cs.geom[shared]], cs.centre[shared]]),
-            np.column_stack([bs.geom[rest], bs.centre[rest]]),
-        ]
-    )
-    ref = np.column_stack([bs.geom, bs.centre])
-    assert len(merged) == len(ref) and len(shared) == len(cs.radius)
-    np.testing.assert_array_equal(np.unique(merged, axis=0), np.unique(ref, axis=0))
+    opts = L.HandSynthesisOptions()
+    field = L._field_cached(mustard, int(opts.nodes))
+    st = L._static(hand, mustard, opts)
+    grids = L._grids(field)
+    poses = L.initial_poses(hand, mustard, 4, 0, 0.1)  # deep inside: the hands penetrate
+    deepest = 0.0
+    for k in range(4):
+        pose = jax.tree_util.tree_map(lambda x, k=k: jnp.asarray(x[k]), poses)
+        pen = np.asarray(L._contacts_of(hand, pose, grids, st)[3])
+        spheres = body_spheres(hand, geom_frames(hand, pose))
+        ref = np.maximum(hand.body_spheres.radius - np.asarray(query_distance(field, spheres)), 0)
+        assert len(pen) == len(ref)
+        np.testing.assert_allclose(np.sort(pen), np.sort(ref), atol=1e-12)
+        deepest = max(deepest, ref.max())
+    assert deepest > 1e-3
 
 
 def test_loop_raises_q_and_keeps_penetration_small(allegro, mustard):

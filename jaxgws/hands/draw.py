@@ -15,6 +15,7 @@ from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from jaxgws import plot
+from jaxgws.hands.kinematics import quat_to_mat_np
 from jaxgws.plot.common import face_shades, set_equal
 
 _HAND_RGB = np.array([0.55, 0.55, 0.6])
@@ -26,17 +27,6 @@ class PlacedGeom(NamedTuple):
 
     triangles: np.ndarray
     contact: bool
-
-
-def _quat_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _sphere_grid(rings: int = 7, segments: int = 12) -> tuple[np.ndarray, np.ndarray]:
@@ -116,7 +106,7 @@ def placed_geoms(hand: Any, pose: Any) -> list[PlacedGeom]:
         raise ValueError(f"pose.joints must have shape ({model.nq},), got {joints.shape}")
     data.qpos[:] = joints
     mujoco.mj_kinematics(model, data)
-    turn = _quat_matrix(np.asarray(pose.wrist_quat, float))
+    turn = quat_to_mat_np(np.asarray(pose.wrist_quat, float))
     shift = np.asarray(pose.wrist_pos, float)
     contacts = set(int(g) for g in hand.contact_geoms)
     placed = []

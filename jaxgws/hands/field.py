@@ -133,7 +133,13 @@ class Corners(NamedTuple):
 
 
 def corners(field: Field, channels: int | None = None) -> Corners:
-    """The :class:`Corners` of ``field``, its first ``channels`` channels (None: all seven)."""
+    """The :class:`Corners` of ``field``, its first ``channels`` channels (None: all seven).
+
+    It holds eight times the field's values of those channels (about 85 MB for all seven at the
+    default 56 nodes in float64).
+    """
+    if channels is not None and not 1 <= channels <= field.table.shape[-1]:
+        raise ValueError(f"channels must be in 1..{field.table.shape[-1]}, got {channels}")
     table = field.table if channels is None else field.table[..., :channels]
     x, y, z = table.shape[:3]
     stacked = [
@@ -147,6 +153,10 @@ def corners(field: Field, channels: int | None = None) -> Corners:
 
 def query(field: Field | Corners, x: jax.Array) -> Nearest:
     """Trilinear :class:`Nearest` of points ``x`` ``(..., 3)`` (jit, vmap and grad safe)."""
+    if field.table.shape[-2 if isinstance(field, Corners) else -1] < 7:
+        raise ValueError(
+            "field: query needs all seven channels (a distance-only grid serves query_distance)"
+        )
     value, extra = _interpolate(field, x)
     normal = value[..., 4:7]
     nsq = jnp.sum(normal * normal, axis=-1, keepdims=True)

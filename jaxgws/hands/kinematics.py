@@ -2,16 +2,16 @@
 
 ``mjx.kinematics`` gives every geom's frame in the hand root frame (the MJCF world frame) for
 given joint values (:func:`local_frames`); the wrist pose then maps that frame into the object
-frame. :func:`geom_frames` does the same with the hand's chain (:class:`Chain`, read once from the
-MJCF): MuJoCo's own recursion written out with rotation matrices, the bodies of one tree level at
-a time, several times cheaper than MJX's general kinematics under ``vmap`` and ``grad``; hands
+frame. :func:`geom_frames` does the same with the hand's chain (:class:`Chain`, read once per
+model): MuJoCo's own recursion written out with rotation matrices, the bodies of one tree level at
+a time, cheaper than MJX's general kinematics under ``vmap`` and ``grad`` for the Allegro hand; hands
 whose bodies carry more than one joint use MJX. Everything here is pure JAX: ``jit``, ``vmap`` and
 ``grad`` through the joints and the wrist pose.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -69,7 +69,8 @@ class Chain(NamedTuple):
     Attributes:
       levels: body ids per tree depth (depth 1 first; body 0 is the root frame).
       parent: ``(nb,)`` parent body.
-      pos, rot: ``(nb, 3)``, ``(nb, 3, 3)`` body frame in its parent's at zero joint values.
+      pos, rot: ``(nb, 3)``, ``(nb, 3, 3)`` body frame in its parent's at the joints' reference
+        values ``qpos0``.
       joint: ``(nb,)`` the body's joint (qpos index), 0 for bodies without one.
       hinge, slide: ``(nb,)`` 1.0 where the body's joint is a hinge / a slide, else 0.
       qpos0: ``(nb,)`` the joint's reference value (MuJoCo turns by ``q - qpos0``).
@@ -95,8 +96,8 @@ class Chain(NamedTuple):
     geom_rot: np.ndarray
 
 
-def _mat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices of quaternions (NumPy, float64 whatever JAX's default)."""
+def quat_to_mat_np(q: np.ndarray) -> np.ndarray:
+    """:func:`quat_to_mat` in NumPy (float64 whatever JAX's default), for constants."""
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     rows = [
@@ -109,10 +110,11 @@ def _mat(q: np.ndarray) -> np.ndarray:
 
 def chain_of(model) -> Chain | None:
     """The :class:`Chain` of an ``mujoco.MjModel``; None where a body has several joints, a
-    ball or free joint, or is a mocap body (:func:`chain_frames` covers none of them)."""
+    ball or free joint, or is a mocap body, or the hand has no joint (:func:`chain_frames`
+    covers none of them)."""
     mujoco, _ = import_mujoco()
     nb = model.nbody
-    if np.any(model.body_jntnum > 1) or np.any(model.body_mocapid[1:] >= 0):
+    if model.njnt == 0 or np.any(model.body_jntnum > 1) or np.any(model.body_mocapid[1:] >= 0):
         return None
     kinds = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
     if any(int(t) not in kinds for t in model.jnt_type):
@@ -133,7 +135,7 @@ def chain_of(model) -> Chain | None:
         levels=tuple(tuple(np.flatnonzero(depth == d).tolist()) for d in range(1, depth.max() + 1)),
         parent=np.asarray(model.body_parentid).copy(),
         pos=np.asarray(model.body_pos, np.float64).copy(),
-        rot=_mat(np.asarray(model.body_quat, np.float64)),
+        rot=quat_to_mat_np(np.asarray(model.body_quat, np.float64)),
         joint=adr,
         hinge=np.where(has & (kind == kinds[0]), 1.0, 0.0),
         slide=np.where(has & (kind == kinds[1]), 1.0, 0.0),
@@ -144,7 +146,7 @@ def chain_of(model) -> Chain | None:
         cross2=cross @ cross,
         geom_body=np.asarray(model.geom_bodyid).copy(),
         geom_pos=np.asarray(model.geom_pos, np.float64).copy(),
-        geom_rot=_mat(np.asarray(model.geom_quat, np.float64)),
+        geom_rot=quat_to_mat_np(np.asarray(model.geom_quat, np.float64)),
     )
 
 
@@ -185,14 +187,17 @@ def chain_frames(chain: Chain, root_pos: jax.Array, root_rot: jax.Array, joints:
     return GeomFrames(gpos, jnp.einsum("gij,gjk->gik", brot, jnp.asarray(chain.geom_rot, dtype)))
 
 
-_CHAINS: dict[str, Chain | None] = {}
+# By model identity, the model kept with its chain (so that its id is not reused): a file
+# rewritten at the same path, or a hand given another model, gets a chain of its own.
+_CHAINS: dict[int, tuple[Any, Chain | None]] = {}
 
 
 def hand_chain(hand: Hand) -> Chain | None:
-    """The :class:`Chain` of ``hand`` (read once per MJCF file), None where MJX is needed."""
-    if hand.xml_path not in _CHAINS:
-        _CHAINS[hand.xml_path] = chain_of(hand.mj_model)
-    return _CHAINS[hand.xml_path]
+    """The :class:`Chain` of ``hand``'s model (read once per model), None where MJX is needed."""
+    key = id(hand.mj_model)
+    if key not in _CHAINS or _CHAINS[key][0] is not hand.mj_model:
+        _CHAINS[key] = (hand.mj_model, chain_of(hand.mj_model))
+    return _CHAINS[key][1]
 
 
 def geom_frames(hand: Hand, pose: HandPose) -> GeomFrames:

@@ -64,6 +64,7 @@ from jaxgws.hands.kinematics import (
 from jaxgws.hands.model import Hand, Spheres
 from jaxgws.solver import SolverOptions, ferrari_canny, solve_direction
 from jaxgws.solver.norms import LINF, SOFT
+from jaxgws.solver.xla_options import options_for
 from jaxgws.synthesis.surrogate import envelope_value
 
 
@@ -271,13 +272,13 @@ def _penalised(score, gaps, pen, grow, opts: HandSynthesisOptions):
     return total, (score, jnp.max(pen))
 
 
-def _energy_frictionless(prm: _Params, grow, hand: Hand, field: Field, st: _Static, opts):
+def _energy_frictionless(prm: _Params, grow, hand: Hand, field: Field | _Grids, st: _Static, opts):
     """One hand's energy with the frictionless quality term (no exact solver traced)."""
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
     return _penalised(frictionless_term(_grasp(contacts, normals, st)), gaps, pen, grow, opts)
 
 
-def _energy_exact(prm: _Params, u, grow, hand: Hand, field: Field, st: _Static, opts):
+def _energy_exact(prm: _Params, u, grow, hand: Hand, field: Field | _Grids, st: _Static, opts):
     """One hand's energy with the exact Q's envelope at direction ``u`` plus ``balance`` F."""
     contacts, normals, gaps, pen = _contacts_of(hand, _pose(prm, st), field, st)
     g = _grasp(contacts, normals, st)
@@ -297,7 +298,7 @@ _LOOP_SOLVER = SolverOptions(
 )
 
 
-def _directions(prm: _Params, hand: Hand, field: Field, st: _Static) -> jax.Array:
+def _directions(prm: _Params, hand: Hand, field: Field | _Grids, st: _Static) -> jax.Array:
     def one(p):
         contacts, normals, _, _ = _contacts_of(hand, _pose(p, st), field, st)
         g = jax.lax.stop_gradient(_grasp(contacts, normals, st))
@@ -341,7 +342,6 @@ def _make_run(hand: Hand, optimizer, cfg):
         prm = optax.apply_updates(prm, updates)
         return (prm, opt_state, u, field, st), e  # each hand's energy per step
 
-    @jax.jit
     def run(prm, field, st):
         opt_state = optimizer.init(prm)
         u = jnp.zeros(prm.pos_cm.shape[:1] + (6,), prm.pos_cm.dtype).at[:, 0].set(1.0)
@@ -349,7 +349,9 @@ def _make_run(hand: Hand, optimizer, cfg):
         carry, trace = jax.lax.scan(step, (prm, opt_state, u, grids, st), jnp.arange(opts.steps))
         return carry[0], trace
 
-    return run
+    # The solver's CPU compile options: its tiny batched products off XLA's thread pool make the
+    # loop about 0.7x the CPU time (benchmarks/results/hand_loop_profile.md).
+    return jax.jit(run, compiler_options=options_for(jax.default_backend()))
 
 
 _RUNS: dict[tuple, Any] = {}
