@@ -154,7 +154,11 @@ def main() -> None:
     p.add_argument("--objects", nargs="+", default=list(OBJECTS))
     p.add_argument("--note", default="", help="a line for the Markdown file (machine, load)")
     p.add_argument("--out", default=os.path.join(RESULTS, "hand_synthesis.json"))
+    p.add_argument(
+        "--cpu-devices", type=int, default=len(os.sched_getaffinity(0)), help="default: cores"
+    )
     args = p.parse_args()
+    jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # the loop splits its hands
     if args.warm:  # the loop jits a fresh closure per call: XLA's disk cache makes the 2nd cheap
         import tempfile
 

@@ -1,5 +1,10 @@
 """jaxgws.hands: MJCF loading, MJX kinematics, the object's distance field, the synthesis loop."""
 
+import os
+import pathlib
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -445,3 +450,40 @@ def test_rank_key_force_closure_first_then_balance_penetration_last(mustard):
     assert plain[3] < -1e5 and exact[3] < -1e5
     assert L.best_of_starts(exact, 2).tolist() == [1, 2]
     assert L.best_of_starts(exact, 4).tolist() == [1]
+
+
+_SPLIT = """
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_num_cpu_devices", 2)
+import numpy as np
+import jaxgws
+from jaxgws.hands import loop as L
+from jaxgws.hands.energy import FRICTIONLESS
+
+hand, mesh = jaxgws.hands.load("allegro"), jaxgws.load_mesh("006_mustard_bottle")
+opts = L.HandSynthesisOptions(steps=5, nodes=16)
+field, st = L._field_cached(mesh, opts.nodes), L._static(hand, mesh, opts)
+prm = L._params(L.initial_poses(hand, mesh, 4, 0, opts.init_depth), hand)
+run = L._run_for(hand, opts._replace(starts=1), FRICTIONLESS)
+split = L._spread(prm)
+assert len(split.pos_cm.sharding.device_set) == 2
+one, two = run(prm, field, st)[0], run(split, field, st)[0]
+assert len(two.pos_cm.sharding.device_set) == 2
+for x, y in zip(one, two, strict=True):
+    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-9, atol=1e-12)
+print("OK")
+"""
+
+
+def test_loop_split_over_two_devices_matches_one():
+    # synthesize splits the hands over the local devices: the same steps as on one device.
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
+    run = subprocess.run(
+        [sys.executable, "-c", _SPLIT], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.startswith("OK")

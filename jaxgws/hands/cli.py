@@ -47,6 +47,13 @@ def configure_hand(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--method", choices=METHODS, default="exact_q", help="default exact_q")
     g.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        help="CPU devices the hands are split over (default: one per core when JAX runs on "
+        "the CPU; 1 turns it off)",
+    )
+    g.add_argument(
         "--starts",
         type=int,
         default=None,
@@ -205,7 +212,10 @@ def _picture(path: str, hand, mesh, arrays: dict) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``synth --hand``; returns the exit status."""
+    from jaxgws.cli.common import setup_devices
+
     _check(args)
+    setup_devices(args)  # before anything runs JAX
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)

@@ -366,6 +366,22 @@ def _run_for(hand: Hand, opts: HandSynthesisOptions, energy: Energy):
     return _RUNS[key]
 
 
+def _spread(prm: _Params) -> _Params:
+    """``prm`` split along the hands over the local devices where there are several and they
+    divide the batch, else as it is.
+
+    Every hand's steps are its own, so the loop then runs data parallel with no collective (on
+    2 CPU devices: 0.6x the wall time of one, ``benchmarks/results/hand_loop_profile.md``).
+    """
+    devices = jax.local_devices()
+    if len(devices) < 2 or prm.pos_cm.shape[0] % len(devices):
+        return prm
+    from jaxgws.solver.sharding import AXIS, batch_mesh
+
+    rows = jax.sharding.NamedSharding(batch_mesh(devices), jax.sharding.PartitionSpec(AXIS))
+    return jax.device_put(prm, rows)
+
+
 def _rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Quaternion (w, x, y, z) of the shortest rotation taking unit ``a`` onto unit ``b`` (rows)."""
     w = 1.0 + np.einsum("ij,ij->i", a, b)
@@ -588,7 +604,7 @@ def synthesize(
     prm = _params(initial_poses(hand, mesh, count, seed, opts.init_depth), hand)
     # The planner's fields do not change the program: one compilation for any of them.
     run = _run_for(hand, opts._replace(starts=1, max_penetration_m=0.0, patch_width=0.0), energy)
-    prm, _ = run(prm, field, st)
+    prm, _ = run(_spread(prm), field, st)
     res = rescore(hand, mesh, _pose(prm, st), opts, wall0)
     if opts.starts > 1:
         res = take(res, best_of_starts(rank_key(res, mesh, energy, opts), int(opts.starts)))
