@@ -41,17 +41,22 @@ class GeomFrames(NamedTuple):
     rot: jax.Array
 
 
-def quat_to_mat(q: jax.Array) -> jax.Array:
-    """Rotation matrix ``(..., 3, 3)`` of quaternions ``(..., 4)`` (w, x, y, z; normalised here)."""
-    sq = jnp.sum(q * q, axis=-1, keepdims=True)
-    q = q / jnp.sqrt(jnp.maximum(sq, 1e-30))
+def _unit_quat_matrix(q, xp):
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` with the array module
+    ``xp`` (``jnp`` or ``np``)."""
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     rows = [
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ]
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+    return xp.stack([xp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+    """Rotation matrix ``(..., 3, 3)`` of quaternions ``(..., 4)`` (w, x, y, z; normalised here)."""
+    sq = jnp.sum(q * q, axis=-1, keepdims=True)
+    return _unit_quat_matrix(q / jnp.sqrt(jnp.maximum(sq, 1e-30)), jnp)
 
 
 def local_frames(hand: Hand, joints: jax.Array) -> GeomFrames:
@@ -98,14 +103,7 @@ class Chain(NamedTuple):
 
 def quat_to_mat_np(q: np.ndarray) -> np.ndarray:
     """:func:`quat_to_mat` in NumPy (float64 whatever JAX's default), for constants."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    return _unit_quat_matrix(q / np.linalg.norm(q, axis=-1, keepdims=True), np)
 
 
 def chain_of(model) -> Chain | None:
