@@ -157,7 +157,7 @@ def object_args(args: argparse.Namespace) -> ObjectArgs:
 # --------------------------------------------------------------------------- JAX and devices
 
 
-def add_cpu_devices(p: argparse.ArgumentParser) -> None:
+def add_cpu_devices(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     p.add_argument(
         "--cpu-devices",
         type=int,

@@ -38,6 +38,8 @@ def contacts_arg(text: str) -> int | tuple[str, ...]:
 
 def configure_hand(p: argparse.ArgumentParser) -> None:
     """The options ``synth`` gains for hands (added to its parser)."""
+    from jaxgws.cli.common import add_cpu_devices
+
     g = p.add_argument_group("hand-level synthesis (with --hand)")
     g.add_argument(
         "--hand",
@@ -46,13 +48,7 @@ def configure_hand(p: argparse.ArgumentParser) -> None:
         help="allegro, parallel-jaw or an MJCF .xml (then name --contacts geoms)",
     )
     g.add_argument("--method", choices=METHODS, default="exact_q", help="default exact_q")
-    g.add_argument(
-        "--cpu-devices",
-        type=int,
-        default=None,
-        help="CPU devices the hands are split over (default: one per core when JAX runs on "
-        "the CPU; 1 turns it off)",
-    )
+    add_cpu_devices(g)  # the hands split over them
     g.add_argument(
         "--starts",
         type=int,

@@ -376,10 +376,9 @@ def _spread(prm: _Params) -> _Params:
     devices = jax.local_devices()
     if len(devices) < 2 or prm.pos_cm.shape[0] % len(devices):
         return prm
-    from jaxgws.solver.sharding import AXIS, batch_mesh
+    from jaxgws.solver.sharding import batch_sharding
 
-    rows = jax.sharding.NamedSharding(batch_mesh(devices), jax.sharding.PartitionSpec(AXIS))
-    return jax.device_put(prm, rows)
+    return jax.device_put(prm, batch_sharding(devices))
 
 
 def _rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:

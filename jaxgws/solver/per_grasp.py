@@ -295,8 +295,8 @@ def descend_candidates(
     """Descend from the best of ``seeds`` ``(k, 6)``, and again from the next best where
     :func:`escalates` (from the same, in float64, where :func:`below_coarse`); the directions
     to polish ``(p, 6)``, the best direction met first (``p = polish_candidates``)."""
-    c, B = contact_matrices(grasp, model)
-    scale = torque_preconditioner(lever_arms(grasp))
+    m = grasp_matrices(grasp, model)
+    c, B, scale = m.c, m.B, m.scale
     values = jax.vmap(lambda u: exact_value(u, c, B, norm))(seeds)
     y = unit(seeds / scale)
     order = _start_order(values, options, y)
@@ -325,7 +325,7 @@ def descend_candidates(
             ],
         )
         found = jnp.concatenate([found, again])
-    return pick_candidates(grasp, seeds, found, norm, model, options)
+    return candidates_from(m, seeds, found, norm, options)
 
 
 def _value_or_inf(u: jax.Array, c: jax.Array, B: jax.Array, norm: Norm) -> jax.Array:

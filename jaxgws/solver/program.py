@@ -399,11 +399,9 @@ def _solve_traced(
             devices = devices[:1]  # inside a caller's shard_map: the rows are this device's
         u = _directions_inlined(solve, norm, model, options, devices)
         if len(devices) > 1:  # the value and its gradient along the batch, not on every device
-            from jaxgws.solver.sharding import AXIS, batch_mesh
+            from jaxgws.solver.sharding import batch_sharding
 
-            spec = jax.sharding.PartitionSpec(AXIS)
-            rows = jax.sharding.NamedSharding(batch_mesh(devices), spec)
-            grasp, u = jax.lax.with_sharding_constraint((grasp, u), rows)
+            grasp, u = jax.lax.with_sharding_constraint((grasp, u), batch_sharding(devices))
     return _finished(grasp, u, norm, model, options)
 
 
@@ -451,10 +449,9 @@ class _Engine:
         if len(devices) == 1:
             self.sharding = jax.sharding.SingleDeviceSharding(devices[0])
         else:
-            from jaxgws.solver.sharding import AXIS, batch_mesh
+            from jaxgws.solver.sharding import batch_sharding
 
-            spec = jax.sharding.PartitionSpec(AXIS)
-            self.sharding = jax.sharding.NamedSharding(batch_mesh(devices), spec)
+            self.sharding = batch_sharding(devices)
 
     def size_for(self, size: int) -> int:
         """The padded batch size a batch of ``size`` grasps runs: the smallest compiled one that

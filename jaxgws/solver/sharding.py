@@ -49,6 +49,11 @@ def batch_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     return Mesh(np.array(devs), (AXIS,))
 
 
+def batch_sharding(devices: Sequence[jax.Device] | None = None) -> NamedSharding:
+    """Arrays split along their first (batch) axis over :func:`batch_mesh` of ``devices``."""
+    return NamedSharding(batch_mesh(devices), PartitionSpec(AXIS))
+
+
 def padded_size(size: int, n_devices: int) -> int:
     """Smallest multiple of ``n_devices`` that is ``>= size`` (and ``>= n_devices``)."""
     return max(1, -(-size // n_devices)) * n_devices
